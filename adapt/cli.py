@@ -243,6 +243,19 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from adapt.compare import compare_markdown, compare_runs, load_runs
+
+    runs = [run for spec in args.runs for run in load_runs(spec)]
+    text = compare_markdown(compare_runs(runs, ref=args.ref, common=args.common))
+    print(text, end="")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text)
+        print(f"wrote {args.out}")
+    return 0
+
+
 # ----------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -387,6 +400,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="sweep folder holding results.json")
     p.set_defaults(func=_cmd_report)
 
+    p = sub.add_parser(
+        "compare",
+        help="paired gains between evaluations of the same test pairs",
+        description="Compare `adapt eval` outputs (folders or results.json) and `adapt sweep` "
+        "folders (each model one run) on the test pairs they share: accuracy @5/10/20, paired "
+        "gains over the reference with pair and object-clustered standard errors, failures, "
+        "precision. Name a run with NAME=PATH.",
+    )
+    p.add_argument("runs", nargs="+", metavar="[NAME=]PATH", help="the first is the reference")
+    p.add_argument("--ref", default=None, help="name of the reference run (default: the first)")
+    p.add_argument(
+        "--common", action="store_true", help="compare on the shared pairs if the sets differ"
+    )
+    p.add_argument("--out", default=None, help="also write the Markdown table here")
+    p.set_defaults(func=_cmd_compare)
+
     p = sub.add_parser("weights", help="list every weight file and where it resolves")
     p.set_defaults(func=_cmd_weights)
 
@@ -448,6 +477,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _user_errors() -> tuple[type[BaseException], ...]:
     from adapt.checkpoints import CheckpointMismatch
+    from adapt.compare import CompareError
     from adapt.evaluation.run import EvalError
     from adapt.finetune import FinetuneError
     from adapt.homography import ImageSourceError
@@ -473,6 +503,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
         EvalError,
         SweepError,
         CheckpointMismatch,
+        CompareError,
         TrainingError,
         WeightsError,
         FileNotFoundError,

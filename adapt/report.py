@@ -111,6 +111,35 @@ def _success(rows: list[dict[str, Any]], th: float) -> dict[str, float]:
     return {row_key(p): float(p["rot_err"] < th) for p in restore_pairs(rows)}
 
 
+def paired_gain(
+    ref_rows: list[dict[str, Any]], rows: list[dict[str, Any]], th: float
+) -> dict[str, Any]:
+    """Accuracy at ``th`` deg of two models on the pairs they share, and the paired gain.
+
+    Args:
+        ref_rows, rows: per-pair result rows (``subset``, ``pair_id``, ``rot_err``) of the
+            reference and of the compared model.
+
+    Returns:
+        ``n`` shared pairs, ``acc_ref`` and ``acc`` (%), ``gain`` (points, ``acc - acc_ref``),
+        its paired standard error ``se`` (points; ``None`` below 2 pairs) and ``relative``
+        (% of ``acc_ref``; ``None`` when that is 0).
+    """
+    a, b = _success(ref_rows, th), _success(rows, th)
+    ids = sorted(set(a) & set(b))
+    d = paired_difference([a[i] for i in ids], [b[i] for i in ids])
+    acc0 = 100.0 * float(np.mean([a[i] for i in ids])) if ids else math.nan
+    acc = 100.0 * float(np.mean([b[i] for i in ids])) if ids else math.nan
+    return {
+        "n": d["n"],
+        "acc_ref": acc0,
+        "acc": acc,
+        "gain": 100.0 * d["mean"],
+        "se": 100.0 * d["se"] if math.isfinite(d["se"]) else None,
+        "relative": 100.0 * (acc - acc0) / acc0 if acc0 > 0 else None,
+    }
+
+
 def compute_gains(results: dict[str, Any]) -> list[dict[str, Any]]:
     """Gain of every fine-tuned model over its zero-shot row, per subset (and ``all``) and
     threshold: paired difference of per-pair 0/1 success (points), its standard error, and the
@@ -126,12 +155,7 @@ def compute_gains(results: dict[str, Any]) -> list[dict[str, Any]]:
             rows = [p for p in m["pairs"] if subset in ("all", p["subset"])]
             zrows = [p for p in z["pairs"] if subset in ("all", p["subset"])]
             for th in THRESHOLDS:
-                b, a = _success(rows, th), _success(zrows, th)
-                ids = sorted(set(a) & set(b))
-                d = paired_difference([a[i] for i in ids], [b[i] for i in ids])
-                acc0 = 100.0 * float(np.mean([a[i] for i in ids])) if ids else math.nan
-                acc = 100.0 * float(np.mean([b[i] for i in ids])) if ids else math.nan
-                rel = 100.0 * (acc - acc0) / acc0 if acc0 > 0 else None
+                g = paired_gain(zrows, rows, th)
                 out.append(
                     {
                         "model": m["key"],
@@ -139,12 +163,12 @@ def compute_gains(results: dict[str, Any]) -> list[dict[str, Any]]:
                         "instances": m["instances"],
                         "subset": subset,
                         "threshold": th,
-                        "n": d["n"],
-                        "acc_zero_shot": acc0,
-                        "acc": acc,
-                        "gain": 100.0 * d["mean"],
-                        "se": 100.0 * d["se"] if math.isfinite(d["se"]) else None,
-                        "relative": rel,
+                        "n": g["n"],
+                        "acc_zero_shot": g["acc_ref"],
+                        "acc": g["acc"],
+                        "gain": g["gain"],
+                        "se": g["se"],
+                        "relative": g["relative"],
                     }
                 )
     return out

@@ -240,6 +240,51 @@ def paired_difference(a: Sequence[float], b: Sequence[float]) -> dict[str, float
     return {"mean": float(d.mean()), "se": se, "n": n}
 
 
+def clustered_difference(
+    a: Sequence[float], b: Sequence[float], clusters: Sequence[str]
+) -> dict[str, float]:
+    """Mean paired difference ``b - a`` with a cluster-robust standard error.
+
+    Pairs of the same object are not independent (an object the model cannot match fails all
+    its pairs), so the pair SE of :func:`paired_difference` can be optimistic. This SE treats
+    each cluster (object) as one draw: with cluster sums ``D_j`` of ``d_i = b_i - a_i`` over
+    ``n_j`` pairs, ``N`` pairs and ``J`` clusters,
+    ``se^2 = J / (J - 1) * sum_j (D_j - n_j * mean)^2 / N^2`` (``nan`` for J < 2).
+
+    Returns:
+        ``mean``, ``se``, ``n`` (pairs), ``clusters`` (J), ``better`` and ``worse`` (clusters
+        whose mean difference is above / below 0).
+    """
+    a_ = np.asarray(a, dtype=np.float64).ravel()
+    b_ = np.asarray(b, dtype=np.float64).ravel()
+    if not (a_.size == b_.size == len(clusters)):
+        raise ValueError("a, b and clusters must have one entry per pair")
+    n = a_.size
+    if n == 0:
+        return {"mean": math.nan, "se": math.nan, "n": 0, "clusters": 0, "better": 0, "worse": 0}
+    d = b_ - a_
+    mean = float(d.mean())
+    names = sorted(set(clusters))
+    index = {c: i for i, c in enumerate(names)}
+    ids = np.array([index[c] for c in clusters])
+    sums = np.bincount(ids, weights=d, minlength=len(names))
+    counts = np.bincount(ids, minlength=len(names))
+    j = len(names)
+    se = (
+        float(math.sqrt(j / (j - 1) * float(np.sum((sums - counts * mean) ** 2))) / n)
+        if j > 1
+        else math.nan
+    )
+    return {
+        "mean": mean,
+        "se": se,
+        "n": n,
+        "clusters": j,
+        "better": int(np.sum(sums > 0)),
+        "worse": int(np.sum(sums < 0)),
+    }
+
+
 def near_identity_count(R_est_list: Sequence[np.ndarray | None], deg: float = 1.0) -> int:
     """How many estimated rotations are within ``deg`` degrees (inclusive) of the identity.
 

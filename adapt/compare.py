@@ -1,0 +1,261 @@
+"""Paired comparison of evaluation results: ``adapt compare REF RUN [RUN ...]``.
+
+Every source is an ``adapt eval`` output (its folder or its ``results.json``) or an
+``adapt sweep`` folder (each of its models becomes one run, named by its key, e.g.
+``lightglue-n10``); ``NAME=PATH`` names a run. The first run is the reference unless ``--ref``
+names another. Each run is compared with the reference on the test pairs both hold:
+
+- accuracy @5/10/20 deg (rotation error, as ``adapt eval``) per subset (Easy, Hard, all);
+- the paired gain in points with its pair standard error (:func:`paired_difference`), and for
+  the mean over the thresholds also the object-clustered SE and how many objects got better or
+  worse (:func:`clustered_difference`): pairs of one object are not independent;
+- failures and match precision.
+
+Runs must have been evaluated on the same test set: the same pairs (by subset and pair id), the
+same render settings, render seed offset, pose estimator and labels. Otherwise the comparison
+stops and says which setting differs; ``--common`` compares on the shared pairs when only the
+pair *sets* differ (e.g. one run evaluated more pairs per object).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from adapt.evaluation.evaluate import THRESHOLDS
+from adapt.evaluation.metrics import clustered_difference
+from adapt.evaluation.run import RESULTS_FORMAT as EVAL_FORMAT
+from adapt.evaluation.run import restore_pairs, row_key, subset_order
+from adapt.report import paired_gain
+from adapt.sweep import RESULTS_FORMAT as SWEEP_FORMAT
+
+
+class CompareError(ValueError):
+    """The runs cannot be compared (missing file, other format, other test set)."""
+
+
+@dataclass
+class EvalRun:
+    """The per-pair results of one model on one test set.
+
+    Attributes:
+        name: label in the table.
+        source: the results.json it came from.
+        pairs: per-pair rows (``subset``, ``pair_id``, ``mesh_id``, ``rot_err``, ...).
+        test_set: what defines the test pairs and their scoring (render settings, seed offset,
+            estimator, labels), compared between runs.
+    """
+
+    name: str
+    source: Path
+    pairs: list[dict[str, Any]]
+    test_set: dict[str, Any]
+
+
+def _test_set(results: dict[str, Any]) -> dict[str, Any]:
+    conf = results.get("config", {})
+    render = {k: v for k, v in conf.get("render", {}).items() if k != "platform"}
+    ev = conf.get("eval", {})
+    return {
+        "render": render,
+        "eval.seed_offset": ev.get("seed_offset"),
+        "eval.pose": ev.get("pose"),
+        "labels": conf.get("labels"),
+        "estimator": results.get("estimator"),
+    }
+
+
+def load_runs(spec: str) -> list[EvalRun]:
+    """The runs of one source: ``[NAME=]PATH``, PATH an eval folder, its results.json, or a
+    sweep folder.
+
+    Raises:
+        CompareError: no results.json there, or not an eval / sweep result.
+    """
+    name, sep, raw = spec.partition("=")
+    if not sep:
+        name, raw = "", spec
+    path = Path(raw)
+    file = path / "results.json" if path.is_dir() else path
+    if not file.is_file():
+        raise CompareError(
+            f"{raw}: no results.json; give an `adapt eval --out` folder, its results.json, or "
+            "an `adapt sweep --out` folder"
+        )
+    try:
+        results = json.loads(file.read_text())
+    except json.JSONDecodeError as e:
+        raise CompareError(f"{file}: not JSON ({e})") from e
+    fmt = results.get("format")
+    test_set = _test_set(results)
+    if fmt == EVAL_FORMAT:
+        label = name or (str(path) if path.is_dir() else str(path.parent))
+        return [EvalRun(label, file, results["pairs"], test_set)]
+    if fmt == SWEEP_FORMAT:
+        prefix = f"{name}:" if name else ""
+        return [EvalRun(prefix + m["key"], file, m["pairs"], test_set) for m in results["models"]]
+    raise CompareError(f"{file}: format {fmt!r} is neither {EVAL_FORMAT!r} nor {SWEEP_FORMAT!r}")
+
+
+def _first_difference(a: Any, b: Any, where: str = "") -> str | None:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            d = _first_difference(a.get(k), b.get(k), f"{where}.{k}" if where else k)
+            if d:
+                return d
+        return None
+    return None if a == b else f"{where}: {a!r} vs {b!r}"
+
+
+def _check_comparable(ref: EvalRun, run: EvalRun, common: bool) -> None:
+    diff = _first_difference(ref.test_set, run.test_set)
+    if diff:
+        raise CompareError(
+            f"{run.name} and {ref.name} were not evaluated on the same test set ({diff}); "
+            "rerun `adapt eval` with the same recipe, render settings and test objects"
+        )
+    a, b = {row_key(p) for p in ref.pairs}, {row_key(p) for p in run.pairs}
+    if a != b and not common:
+        raise CompareError(
+            f"{run.name} has {len(b)} test pairs and {ref.name} {len(a)}, {len(a & b)} shared; "
+            "evaluate both on the same objects and pairs per object, or pass --common to "
+            "compare on the shared pairs"
+        )
+    if not a & b:
+        raise CompareError(f"{run.name} and {ref.name} share no test pair")
+
+
+def _subset_rows(pairs: list[dict[str, Any]], subset: str, keys: set[str]) -> list[dict]:
+    return [p for p in pairs if subset in ("all", p["subset"]) and row_key(p) in keys]
+
+
+def _success_matrix(rows: list[dict[str, Any]]) -> dict[str, list[float]]:
+    return {row_key(p): [float(p["rot_err"] < th) for th in THRESHOLDS] for p in rows}
+
+
+def _accuracy(rows: list[dict[str, Any]], th: float) -> float:
+    return 100.0 * float(np.mean([p["rot_err"] < th for p in rows])) if rows else math.nan
+
+
+def _failures_precision(rows: list[dict[str, Any]]) -> tuple[int, float]:
+    failures = sum(bool(p.get("failed")) for p in rows)
+    pred = sum(int(p.get("n_predicted") or 0) for p in rows)
+    corr = sum(int(p.get("n_correct") or 0) for p in rows)
+    return failures, (100.0 * corr / pred if pred else math.nan)
+
+
+def compare_runs(
+    runs: list[EvalRun], ref: str | None = None, common: bool = False
+) -> dict[str, Any]:
+    """Compare every run with the reference run.
+
+    Args:
+        runs: at least two runs.
+        ref: the reference's name (default: the first run).
+        common: compare on the shared pairs when the pair sets differ.
+
+    Returns:
+        ``{"reference": name, "thresholds": [...], "rows": [...]}``; one row per run and subset
+        (the subsets of the reference, then ``all``) with ``n``, ``acc`` (list over thresholds),
+        ``gain`` / ``se`` (lists, points; ``None`` for the reference), ``mean_gain`` with
+        ``mean_se`` (pair SE of the mean over thresholds), ``object_se``, ``objects_better``,
+        ``objects_worse``, ``failures`` and ``precision`` (%).
+
+    Raises:
+        CompareError: fewer than two runs, an unknown or ambiguous ``ref``, or runs on
+            different test sets.
+    """
+    if len(runs) < 2:
+        raise CompareError("give at least two runs to compare (the first is the reference)")
+    names = [r.name for r in runs]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise CompareError(f"runs named twice: {dupes}; name them with NAME=PATH")
+    if ref is None:
+        reference = runs[0]
+    else:
+        matching = [r for r in runs if r.name == ref]
+        if not matching:
+            raise CompareError(f"--ref {ref!r} is none of the runs: {names}")
+        reference = matching[0]
+    for run in runs:
+        if run is not reference:
+            _check_comparable(reference, run, common)
+    keys = {row_key(p) for p in reference.pairs}
+    for run in runs:
+        keys &= {row_key(p) for p in run.pairs}
+    subsets = [*subset_order(sorted({p["subset"] for p in reference.pairs})), "all"]
+
+    rows = []
+    for run in [reference, *[r for r in runs if r is not reference]]:
+        for subset in subsets:
+            mine = restore_pairs(_subset_rows(run.pairs, subset, keys))
+            theirs = restore_pairs(_subset_rows(reference.pairs, subset, keys))
+            failures, precision = _failures_precision(mine)
+            row: dict[str, Any] = {
+                "run": run.name,
+                "subset": subset,
+                "n": len(mine),
+                "acc": [_accuracy(mine, th) for th in THRESHOLDS],
+                "failures": failures,
+                "precision": precision,
+            }
+            if run is not reference:
+                gains = [paired_gain(theirs, mine, th) for th in THRESHOLDS]
+                row["gain"] = [g["gain"] for g in gains]
+                row["se"] = [g["se"] for g in gains]
+                b, a = _success_matrix(mine), _success_matrix(theirs)
+                ids = sorted(b)
+                objects = {row_key(p): p.get("mesh_id", p["pair_id"]) for p in mine}
+                mean_b = [float(np.mean(b[i])) for i in ids]
+                mean_a = [float(np.mean(a[i])) for i in ids]
+                c = clustered_difference(mean_a, mean_b, [objects[i] for i in ids])
+                d = np.asarray(mean_b) - np.asarray(mean_a)
+                row["mean_gain"] = 100.0 * c["mean"]
+                row["mean_se"] = (
+                    100.0 * float(np.std(d, ddof=1) / math.sqrt(d.size)) if d.size > 1 else None
+                )
+                row["object_se"] = 100.0 * c["se"] if math.isfinite(c["se"]) else None
+                row["objects_better"], row["objects_worse"] = c["better"], c["worse"]
+                row["objects"] = c["clusters"]
+            rows.append(row)
+    return {"reference": reference.name, "thresholds": list(THRESHOLDS), "rows": rows}
+
+
+def _num(v: float | None, sign: bool = False) -> str:
+    if v is None or not math.isfinite(v):
+        return "-"
+    return f"{v:+.1f}" if sign else f"{v:.1f}"
+
+
+def compare_markdown(result: dict[str, Any]) -> str:
+    """The comparison as a Markdown table (one row per run and subset)."""
+    ths = "/".join(str(t) for t in result["thresholds"])
+    lines = [
+        f"Reference: **{result['reference']}**. Accuracy = % of pairs with rotation error below "
+        f"{ths} deg; gains are paired (same pairs), in points, with the pair standard error; "
+        "the mean over the thresholds also gives the object-clustered SE and the objects that "
+        "got better / worse.",
+        "",
+        f"| run | subset | pairs | acc@{ths} | gain @{ths} (SE) | mean gain (pair SE, object SE)"
+        " | objects +/- | failures | precision |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in result["rows"]:
+        acc = " / ".join(_num(a) for a in r["acc"])
+        if "gain" in r:
+            gain = " / ".join(f"{_num(g, True)} ({_num(s)})" for g, s in zip(r["gain"], r["se"]))
+            mean = f"{_num(r['mean_gain'], True)} ({_num(r['mean_se'])}, {_num(r['object_se'])})"
+            objects = f"{r['objects_better']} / {r['objects_worse']} of {r['objects']}"
+        else:
+            gain, mean, objects = "reference", "", ""
+        lines.append(
+            f"| {r['run']} | {r['subset']} | {r['n']} | {acc} | {gain} | {mean} | {objects} | "
+            f"{r['failures']} | {_num(r['precision'])} |"
+        )
+    return "\n".join(lines) + "\n"
