@@ -476,6 +476,40 @@ def test_best_and_last_selection_and_card(tmp_path):
         make(tmp_path / "bad", validate=validate, steps=2, best_metric="auc").fit()
 
 
+def test_best_tolerance_keeps_the_later_checkpoint_within_noise(tmp_path):
+    def run(folder, values, **kw):
+        scores = iter(values)
+        snaps = {}
+
+        def validate(model):
+            snaps[len(snaps)] = {k: v.clone() for k, v in model.state_dict().items()}
+            return {"score": next(scores)}
+
+        s = make(folder, validate=validate, steps=2 * len(values), val_every=2,
+                 best_metric="score", best_mode="max", **kw).fit()  # fmt: skip
+        return s["best"], snaps
+
+    # 44.8 -> 43.2 -> 43.2 (as the 30-instance run): without tolerance the first is kept
+    best, _ = run(tmp_path / "strict", [44.8, 43.2, 43.2])
+    assert best["step"] == 2 and best["top"] == 44.8
+    best, snaps = run(tmp_path / "tol", [44.8, 43.2, 43.2], best_tolerance=2.0)
+    assert best["step"] == 6 and best["value"] == 43.2 and best["top"] == 44.8
+    assert_same(weights(tmp_path / "tol" / "best.safetensors"), snaps[2])
+    # the tolerance is measured from the best value seen, so it cannot drift downwards
+    best, _ = run(tmp_path / "drift", [44.8, 43.2, 41.6], best_tolerance=2.0)
+    assert best["step"] == 4 and best["top"] == 44.8
+    # a clearly better later value still wins and raises the top
+    best, _ = run(tmp_path / "up", [40.0, 45.0, 43.5], best_tolerance=1.0)
+    assert best["step"] == 4 and best["top"] == 45.0
+    # min mode: lower is better, within tolerance above the lowest
+    scores = iter([1.0, 1.05])
+    s = make(tmp_path / "min", validate=lambda m: {"loss": next(scores)}, steps=4, val_every=2,
+             best_tolerance=0.1).fit()  # fmt: skip
+    assert s["best"]["step"] == 4
+    with pytest.raises(ConfigError, match="best_tolerance"):
+        make(tmp_path / "neg", best_tolerance=-1.0)
+
+
 # ----------------------------------------------------------------------------- schedule
 def test_lr_schedule_values(tmp_path):
     sched = {"type": "exp", "decay": 0.9, "start": 5, "warmup": 0}

@@ -400,7 +400,10 @@ class Trainer:
       validation, every ``checkpoint_every`` steps if set, and after the last step.
     - ``best``: the checkpoint whose ``validate()[best_metric]`` is lowest (``best_mode: min``)
       or highest. Without ``validate``, the mean training loss since the previous validation
-      step stands in (recorded as ``source: train_loss``).
+      step stands in (recorded as ``source: train_loss``). With ``best_tolerance`` t > 0, a
+      later validation within t of the best value so far also becomes ``best``: on a small
+      validation set a difference below its noise level cannot tell two checkpoints apart,
+      and the more-trained one is kept (``best.top`` records the best value seen).
     - NaN/inf loss (on any rank) or, without a GradScaler, a NaN/inf gradient norm: the step is
       skipped (no update; the data and lr schedule move on) with a warning; more than
       ``max_bad_steps`` such steps in a row raise :class:`TrainingError`.
@@ -435,6 +438,7 @@ class Trainer:
         "max_bad_steps": 5,  # more than this many NaN/inf steps in a row: TrainingError
         "best_metric": "loss",
         "best_mode": "min",
+        "best_tolerance": 0.0,  # a later value within this of the best so far replaces it
         "train_params": "all",
         "l2sp": 0.0,
         "device": "auto",
@@ -518,6 +522,8 @@ class Trainer:
                 f"batch_size is the global batch and must be divisible by the number of "
                 f"processes: {c['batch_size']} % {self.env.world_size} != 0"
             )
+        if float(c["best_tolerance"]) < 0:
+            raise ConfigError(f"best_tolerance must be >= 0, got {c['best_tolerance']}")
         for key, choices in (
             ("amp", ("auto", "off", "bf16", "fp16")),
             ("best_mode", ("min", "max")),
@@ -816,10 +822,18 @@ class Trainer:
             return False
         if value is None or not math.isfinite(value):
             return False
-        cur = self.best.get("value")
-        better = cur is None or (value < cur if mode == "min" else value > cur)
+        top = self.best.get("top", self.best.get("value"))
+        tol = float(self.conf["best_tolerance"])
+        sign = 1.0 if mode == "max" else -1.0
+        if top is None:
+            better, new_top = True, value
+        else:
+            # strictly better as before; with a tolerance also "not worse than top - tol"
+            better = sign * (value - top) > 0 or (tol > 0 and sign * (value - top) >= -tol)
+            new_top = value if sign * (value - top) > 0 else top
         if better:
             self.best.update(value=float(value), step=self.step, source=source)
+        self.best["top"] = float(new_top)
         return better
 
     # ------------------------------------------------------------------ checkpoint & card
