@@ -93,7 +93,7 @@ def main() -> int:
         if not (folder / "eval" / "results.json").is_file():
             ft = [f"data.train_ids={id_list(train)}", f"data.val_ids={id_list(val)}"]
             if (folder / "ckpt" / "checkpoint.json").is_file():
-                ft.append("--resume")  # an interrupted fine-tune continues (or is done)
+                ft.insert(0, "--resume")  # an interrupted fine-tune continues (or is done)
             run([adapt, "finetune", *common, "--out", str(folder / "ckpt"), *ft,
                  "train.progress=false", *args.overrides, *SETTINGS[name]], log)  # fmt: skip
             # The setting's overrides are for training only: every setting is scored on the
