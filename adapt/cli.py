@@ -111,8 +111,12 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
         args.meshes, conf, out, base=args.base, resume=args.resume, progress=not args.quiet
     )
     best = summary.get("best") or {}
+    done, total = summary.get("steps_this_run", summary["steps"]), summary["steps"]
+    what = f"{done} steps" if done == total else f"{done} more steps (now {total})"
+    if done == 0:
+        what = f"nothing to train: the run already has its {total} steps"
     print(
-        f"fine-tuned {summary['steps']} steps in {summary['seconds'] / 60:.1f} min; best "
+        f"fine-tuned {what} in {summary['seconds'] / 60:.1f} min; best "
         f"{best.get('metric')} = {best.get('value')} at step {best.get('step')}"
     )
     print(f"checkpoint: {out}/best.safetensors (card: {out}/card.json)")

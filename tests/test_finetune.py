@@ -153,6 +153,17 @@ def test_existing_run_needs_resume(finished, meshes, capsys):
     assert rc == 1 and "--resume" in err
 
 
+def test_resuming_a_finished_run_says_there_is_nothing_to_train(finished, meshes, tmp_path, capsys):
+    tmp = finished[0]
+    shutil.copytree(tmp / "ckpt", tmp_path / "ckpt")
+    before = (tmp_path / "ckpt" / "last.safetensors").read_bytes()
+    args = ["finetune", "--quiet", "--resume", "--meshes", str(meshes), "--out"]
+    rc = main([*args, str(tmp_path / "ckpt"), *TINY, f"data.cache_dir={tmp / 'cache'}"])
+    assert rc == 0
+    assert "nothing to train: the run already has its 4 steps" in capsys.readouterr().out
+    assert (tmp_path / "ckpt" / "last.safetensors").read_bytes() == before
+
+
 @pytest.mark.parametrize("name", ["omniglue", "superglue"])
 def test_shipped_bases_are_the_default(meshes, tmp_path, name):
     from adapt.checkpoints import BASE_DIR
