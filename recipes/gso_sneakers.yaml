@@ -33,6 +33,7 @@ train:
   lr_schedule: {type: exp, decay: 0.999991, start: 10000, warmup: 0}
   train_params: all
   val_every: 1000
+  best_tolerance: 2.0         # 50 validation pairs: a later checkpoint within 2 points wins (quick.yaml)
   num_workers: 8
 
 eval:

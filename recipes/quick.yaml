@@ -52,6 +52,11 @@ train:
   grad_clip: 1.0
   l2sp: 0.0                  # pull towards the base weights (0 = off)
   val_every: 200
+  # Keep the later checkpoint when its validation acc_mean is within 2 points of the best so far
+  # (64 validation pairs cannot tell such checkpoints apart). Measured with 30 instances: the
+  # strict rule kept step 200 (44.8 vs 43.2 at 400/600); step 600 was better on 420 tuning-object
+  # pairs by +2.9 points (SE 1.3) with 9 failures instead of 48.
+  best_tolerance: 2.0
   log_every: 10
   num_workers: 2
   seed: 0
