@@ -2,7 +2,10 @@
 # Every key can be overridden on the command line, e.g. `train.steps=100 data.instances=20`.
 # Chosen by measurement on held-out YCB objects (docs/results/finetune_ycb_quick.md): the match
 # threshold (0.02, not LightGlue's 0.1), the validation size, and training all layers for 600
-# steps at the paper's lr (10 instances: ~12 min of training on 2 CPU cores).
+# steps at the paper's lr (10 instances: ~12 min of training on 2 CPU cores), and keeping a later
+# checkpoint within 2 points of the best. The data settings below (pairs per object, the
+# Easy/Hard mix, black background, lighting and scale augmentation, l2sp 0) each beat or tie
+# their alternative on 420 tuning-object pairs (bench/recipe_ablations.py; same document).
 
 data:
   instances: 10              # training objects drawn (by data.seed) from --meshes
