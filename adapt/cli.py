@@ -111,7 +111,7 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
         args.meshes, conf, out, base=args.base, resume=args.resume, progress=not args.quiet
     )
     best = summary.get("best") or {}
-    done, total = summary.get("steps_this_run", summary["steps"]), summary["steps"]
+    done, total = summary["steps_this_run"], summary["steps"]
     what = f"{done} steps" if done == total else f"{done} more steps (now {total})"
     if done == 0:
         what = f"nothing to train: the run already has its {total} steps"

@@ -28,10 +28,10 @@ from typing import Any
 import numpy as np
 
 from adapt.evaluation.evaluate import THRESHOLDS
-from adapt.evaluation.metrics import clustered_difference
+from adapt.evaluation.metrics import clustered_difference, paired_difference
 from adapt.evaluation.run import RESULTS_FORMAT as EVAL_FORMAT
 from adapt.evaluation.run import restore_pairs, row_key, subset_order
-from adapt.report import paired_gain
+from adapt.report import paired_gain, success_by_pair
 from adapt.sweep import RESULTS_FORMAT as SWEEP_FORMAT
 
 
@@ -134,10 +134,6 @@ def _subset_rows(pairs: list[dict[str, Any]], subset: str, keys: set[str]) -> li
     return [p for p in pairs if subset in ("all", p["subset"]) and row_key(p) in keys]
 
 
-def _success_matrix(rows: list[dict[str, Any]]) -> dict[str, list[float]]:
-    return {row_key(p): [float(p["rot_err"] < th) for th in THRESHOLDS] for p in rows}
-
-
 def _accuracy(rows: list[dict[str, Any]], th: float) -> float:
     return 100.0 * float(np.mean([p["rot_err"] < th for p in rows])) if rows else math.nan
 
@@ -209,17 +205,17 @@ def compare_runs(
                 gains = [paired_gain(theirs, mine, th) for th in THRESHOLDS]
                 row["gain"] = [g["gain"] for g in gains]
                 row["se"] = [g["se"] for g in gains]
-                b, a = _success_matrix(mine), _success_matrix(theirs)
-                ids = sorted(b)
+                # per pair: the share of the thresholds it meets, for the mean over thresholds
                 objects = {row_key(p): p.get("mesh_id", p["pair_id"]) for p in mine}
-                mean_b = [float(np.mean(b[i])) for i in ids]
-                mean_a = [float(np.mean(a[i])) for i in ids]
+                ids = sorted(objects)
+                b = [success_by_pair(mine, th) for th in THRESHOLDS]
+                a = [success_by_pair(theirs, th) for th in THRESHOLDS]
+                mean_b = [float(np.mean([s[i] for s in b])) for i in ids]
+                mean_a = [float(np.mean([s[i] for s in a])) for i in ids]
                 c = clustered_difference(mean_a, mean_b, [objects[i] for i in ids])
-                d = np.asarray(mean_b) - np.asarray(mean_a)
+                se = paired_difference(mean_a, mean_b)["se"]
                 row["mean_gain"] = 100.0 * c["mean"]
-                row["mean_se"] = (
-                    100.0 * float(np.std(d, ddof=1) / math.sqrt(d.size)) if d.size > 1 else None
-                )
+                row["mean_se"] = 100.0 * se if math.isfinite(se) else None
                 row["object_se"] = 100.0 * c["se"] if math.isfinite(c["se"]) else None
                 row["objects_better"], row["objects_worse"] = c["better"], c["worse"]
                 row["objects"] = c["clusters"]

@@ -107,7 +107,8 @@ def _zero_shot(results: dict[str, Any], matcher: str) -> dict[str, Any] | None:
     return None
 
 
-def _success(rows: list[dict[str, Any]], th: float) -> dict[str, float]:
+def success_by_pair(rows: list[dict[str, Any]], th: float) -> dict[str, float]:
+    """1.0 / 0.0 per pair key: rotation error below ``th`` deg (a failure never succeeds)."""
     return {row_key(p): float(p["rot_err"] < th) for p in restore_pairs(rows)}
 
 
@@ -125,7 +126,7 @@ def paired_gain(
         its paired standard error ``se`` (points; ``None`` below 2 pairs) and ``relative``
         (% of ``acc_ref``; ``None`` when that is 0).
     """
-    a, b = _success(ref_rows, th), _success(rows, th)
+    a, b = success_by_pair(ref_rows, th), success_by_pair(rows, th)
     ids = sorted(set(a) & set(b))
     d = paired_difference([a[i] for i in ids], [b[i] for i in ids])
     acc0 = 100.0 * float(np.mean([a[i] for i in ids])) if ids else math.nan
@@ -174,10 +175,14 @@ def compute_gains(results: dict[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
-def resolution(results: dict[str, Any]) -> dict[str, Any]:
+def resolution(
+    results: dict[str, Any], gains: list[dict[str, Any]] | None = None
+) -> dict[str, Any]:
     """How many test pairs there are and what paired difference they resolve (at
     :data:`RESOLUTION_Z` standard errors, success rate :data:`RESOLUTION_P`, correlation
-    :data:`RESOLUTION_RHO`), plus the pairs needed to resolve 5 and 10 points."""
+    :data:`RESOLUTION_RHO`), plus the pairs needed to resolve 5 and 10 points.
+
+    ``gains``: :func:`compute_gains` of ``results`` when the caller has them already."""
     counts: dict[str, int] = {}
     if results["models"]:
         for p in results["models"][0]["pairs"]:
@@ -188,7 +193,7 @@ def resolution(results: dict[str, Any]) -> dict[str, Any]:
     # The same from the measured paired SEs of this sweep's gains (median over models and
     # thresholds): SE scales as 1/sqrt(n), so n * (z SE / delta)^2 pairs resolve delta points.
     measured: dict[str, dict[str, float | int]] = {}
-    gains = compute_gains(results)
+    gains = compute_gains(results) if gains is None else gains
     for s, n in counts.items():
         ses = [g["se"] for g in gains if g["subset"] == s and g["se"]]
         if n and ses:
@@ -288,7 +293,7 @@ def table_markdown(results: dict[str, Any]) -> str:
     """``table.md``: see the module docstring."""
     gains = compute_gains(results)
     cols = [s for s in ("hard", "easy") if s in _subsets(results)] or _subsets(results)
-    res = resolution(results)
+    res = resolution(results, gains)
     tp = results["test_pairs"]
     conf = results["config"]
     lines = [

@@ -501,7 +501,7 @@ def run_sweep(
     }
     results = json.loads(dump_json(results))
     results["gains"] = compute_gains(results)
-    results["resolution"] = resolution(results)
+    results["resolution"] = resolution(results, results["gains"])
     write_json(out / "results.json", results)
     written = write_report(out)
     print(f"pose estimator: {estimator}; background: {conf['render']['background']['kind']}")

@@ -825,12 +825,10 @@ class Trainer:
         top = self.best.get("top", self.best.get("value"))
         tol = float(self.conf["best_tolerance"])
         sign = 1.0 if mode == "max" else -1.0
-        if top is None:
-            better, new_top = True, value
-        else:
-            # strictly better as before; with a tolerance also "not worse than top - tol"
-            better = sign * (value - top) > 0 or (tol > 0 and sign * (value - top) >= -tol)
-            new_top = value if sign * (value - top) > 0 else top
+        # > 0: better than the best seen; a tolerance also accepts "no worse than top - tol"
+        delta = math.inf if top is None else sign * (value - top)
+        better = delta > 0 or (tol > 0 and delta >= -tol)
+        new_top = value if delta > 0 else top
         if better:
             self.best.update(value=float(value), step=self.step, source=source)
         self.best["top"] = float(new_top)
