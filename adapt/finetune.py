@@ -38,7 +38,7 @@ from synth.config import ConfigError, merge
 from synth.dataset import PairDataset
 from synth.gt import KeypointLabeler
 from synth.meshes import MeshError, MeshRecord, load_mesh, scan_meshes
-from synth.pipeline import DEFAULT_RENDER_CONF, run_render
+from synth.pipeline import DEFAULT_RENDER_CONF, render_identity, run_render
 
 log = logging.getLogger("adapt.finetune")
 
@@ -155,7 +155,9 @@ def check_loadable(records: list[MeshRecord]) -> tuple[list[MeshRecord], dict[st
 
 # ----------------------------------------------------------------------------- rendering
 def render_dir(cache: Path, meshes: Path, render_conf: dict) -> Path:
-    key = json.dumps({"meshes": str(meshes.resolve()), "render": render_conf}, sort_keys=True)
+    key = json.dumps(
+        {"meshes": str(meshes.resolve()), "render": render_identity(render_conf)}, sort_keys=True
+    )
     return cache / "renders" / hashlib.sha256(key.encode()).hexdigest()[:16]
 
 

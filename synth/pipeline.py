@@ -58,9 +58,30 @@ def normalise_render_conf(conf: dict | None) -> dict:
     return conf
 
 
-def pair_seed(seed: int, pid: str) -> int:
-    """A 63-bit seed for one pair, independent of worker and shard order."""
-    digest = hashlib.sha256(f"{seed}:{pid}".encode()).digest()
+#: Version of the rule that derives per-pair seeds (2: the subset enters the seed). It is part
+#: of a dataset's identity (:func:`render_identity`), so no cache made under another rule is
+#: reused as if it held the same pairs.
+SEED_SCHEME = 2
+
+
+def render_identity(conf: dict) -> dict:
+    """What determines a render's pairs: its merged settings and the seed rule."""
+    return {**conf, "seed_scheme": SEED_SCHEME}
+
+
+def subset_key(baseline: Sequence[float]) -> str:
+    """The key of a pair's subset: its baseline range, e.g. ``"15-45"`` for GSO Easy.
+
+    It enters :func:`pair_seed`, so that pairs with the same index in different subsets (an
+    Easy and a Hard render of one object) draw independent views instead of one shared view 0.
+    """
+    lo, hi = (float(x) for x in baseline)
+    return f"{lo:g}-{hi:g}"
+
+
+def pair_seed(seed: int, pid: str, subset: str) -> int:
+    """A 63-bit seed for one pair of one subset, independent of worker and shard order."""
+    digest = hashlib.sha256(f"{seed}:{subset}:{pid}".encode()).digest()
     return int.from_bytes(digest[:8], "little") >> 1
 
 
@@ -160,7 +181,7 @@ class PairRenderer:
             return PairResult(pid, record.mesh_id, False, str(e), mesh_error=True)
         timings["load"] += time.perf_counter() - t
 
-        seed = pair_seed(self.conf["seed"], pid)
+        seed = pair_seed(self.conf["seed"], pid, subset_key(self.conf["camera"]["baseline"]))
         rng = np.random.default_rng(seed)
         best, attempts = -1, 0
         while attempts < self.conf["max_attempts"]:
@@ -298,7 +319,7 @@ def run_render(
         )
     try:
         out.mkdir(parents=True, exist_ok=True)
-        ds.write_dataset_info(out, conf)
+        ds.write_dataset_info(out, render_identity(conf))
     except PermissionError as e:
         raise RenderJobError(f"cannot write to {out}: {e}") from e
 

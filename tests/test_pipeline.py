@@ -67,6 +67,28 @@ def test_other_seed_differs(meshes, reference, tmp_path):
     assert files_of(tmp_path) != files_of(reference)
 
 
+def test_subsets_draw_independent_views(meshes, tmp_path):
+    """An Easy and a Hard render share pair ids ("mesh/index") but not their views: before the
+    subset entered the pair seed, pairs with the same index had the same view 0 and image0."""
+    renders = {}
+    for name in ("easy", "hard"):
+        conf = {**SMALL, "camera": {**SMALL["camera"], "baseline": name}}
+        run_render(meshes, tmp_path / name, conf, progress=False)
+        data = ds.PairDataset(tmp_path / name)
+        renders[name] = {r.pair_id: r for r in data.records}
+    easy, hard = renders["easy"], renders["hard"]
+    assert set(easy) == set(hard) and len(easy) == 4
+    for pid in easy:
+        assert easy[pid].T_world_cam0 != hard[pid].T_world_cam0, pid
+        assert easy[pid].seed != hard[pid].seed
+    images = {
+        name: {(p.parent.name, p.read_bytes()) for p in (tmp_path / name).rglob("image0.png")}
+        for name in renders
+    }
+    assert len(images["easy"]) == 4
+    assert not {b for _, b in images["easy"]} & {b for _, b in images["hard"]}
+
+
 def test_resume_skips_finished_pairs(meshes, reference, tmp_path):
     shutil.copytree(reference, tmp_path / "d")
     out = tmp_path / "d"
