@@ -147,6 +147,8 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
         conf["data"]["images"], conf["data"]["source"] = args.images, "homography"
     if args.megadepth is not None:
         conf["data"]["megadepth"]["root"], conf["data"]["source"] = args.megadepth, "megadepth"
+    if args.scenes is not None:
+        conf["data"]["scenes"]["root"], conf["data"]["source"] = args.scenes, "scenes"
     if args.evaluate is not None:
         res = evaluate_checkpoint(args.evaluate, conf, split=args.split, which=args.which,
                                   progress=not args.quiet)  # fmt: skip
@@ -174,6 +176,17 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     if args.export:
         path = export_checkpoint(out, args.export)
         print(f"exported: {path} (card: {Path(args.export) / 'card.json'})")
+    return 0
+
+
+def _cmd_scenes(args: argparse.Namespace) -> int:
+    from adapt.pretrain import write_scene_corpus
+
+    info = write_scene_corpus(
+        args.out, args.images, args.n, args.seed, args.val_images, args.test_images,
+        args.split_seed,
+    )  # fmt: skip
+    print(f"{args.n} scenes from {len(info['photos'])} photos: {args.out}/meshes, backgrounds/")
     return 0
 
 
@@ -314,15 +327,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "pretrain",
-        help="pretrain omniglue/superglue on homography pairs of images (SH100/SH200) or MegaDepth",
+        help="pretrain omniglue/superglue on homography pairs of images (SH100/SH200), rendered "
+        "procedural scenes or MegaDepth",
         description="Train a matcher on synthetic homography pairs of --images (a folder, or "
-        "'skimage' for scikit-image's bundled photos) or on MegaDepth (--megadepth ROOT) with the "
-        "training engine of finetune (resume, DDP via torchrun); validate by match precision and "
-        "recall on held-out pairs. --evaluate CKPT only tests a checkpoint.",
+        "'debian' for Debian's photo corpus, 'skimage' for scikit-image's photos), on rendered "
+        "pairs of procedural scenes (--scenes DIR, from `adapt scenes`) or on MegaDepth "
+        "(--megadepth ROOT) with the training engine of finetune (resume, DDP via torchrun); "
+        "validate by match precision and recall on held-out pairs. --evaluate CKPT only tests "
+        "a checkpoint.",
     )
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--images", default=None, help="folder of images, or 'skimage'")
+    src.add_argument("--images", default=None, help="folder of images, 'debian' or 'skimage'")
     src.add_argument("--megadepth", default=None, help="MegaDepth root (LoFTR layout)")
+    src.add_argument("--scenes", default=None, help="procedural scenes from `adapt scenes`")
     p.add_argument("--matcher", default=None, help="omniglue | superglue (default: recipe's)")
     p.add_argument("--base", default=None, help="checkpoint folder of a previous stage")
     p.add_argument("--out", default=None, help="output folder (default runs/pretrain/NAME-STAGE)")
@@ -440,6 +457,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n", type=int, default=6, help="number of objects")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_cmd_demo_meshes)
+
+    p = sub.add_parser(
+        "scenes",
+        help="write procedural scenes of photo-textured shapes for the 3D pretraining stage",
+        description="Write N scenes (2-4 procedural shapes each, textured with crops of the "
+        "training photos of --images) to OUT/meshes, and those photos to OUT/backgrounds; "
+        "`adapt pretrain --scenes OUT` renders and trains on them. The photos held out by the "
+        "homography stages' split (--val-images, --test-images, --split-seed) are not used.",
+    )
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--images", default="debian", help="folder of photos, 'debian' or 'skimage'")
+    p.add_argument("--n", type=int, default=200, help="number of scenes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--val-images", type=float, default=3, help="as the homography stages")
+    p.add_argument("--test-images", type=float, default=3, help="as the homography stages")
+    p.add_argument("--split-seed", type=int, default=0, help="as the homography stages")
+    p.set_defaults(func=_cmd_scenes)
     return parser
 
 

@@ -8,6 +8,9 @@ DataLoader worker processes.
 
 from __future__ import annotations
 
+import hashlib
+import json
+import logging
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -19,9 +22,14 @@ from torch.utils.data import Dataset
 
 from adapt.features import DinoV2, FeatureCache, extract_cached, get_extractor
 from adapt.weights import sha256_file
+from synth.cameras import parse_baseline
 from synth.config import ConfigError, merge
 from synth.dataset import PairDataset, PairRecord, read_depth, read_image
 from synth.gt import KeypointLabeler
+from synth.meshes import MeshRecord
+from synth.pipeline import DEFAULT_RENDER_CONF, render_identity, run_render
+
+log = logging.getLogger("adapt.data")
 
 
 def resolve_device(name: str = "auto") -> torch.device:
@@ -216,4 +224,40 @@ def collate(items: list[dict[str, Tensor]]) -> dict[str, Tensor]:
             fill = -2 if key.startswith("gt_matches") else 0
             vals = [torch.cat([v, v.new_full((n - v.shape[0], *v.shape[1:]), fill)]) for v in vals]
         out[key] = torch.stack(vals)
+    return out
+
+
+# ----------------------------------------------------------------------------- rendered sets
+def render_dir(cache: Path, meshes: Path, render_conf: dict) -> Path:
+    key = json.dumps(
+        {"meshes": str(meshes.resolve()), "render": render_identity(render_conf)}, sort_keys=True
+    )
+    return cache / "renders" / hashlib.sha256(key.encode()).hexdigest()[:16]
+
+
+def render_sets(
+    meshes: Path,
+    objects: list[MeshRecord],
+    render: dict,
+    pairs: dict[str, int],
+    cache: Path,
+    progress: bool,
+    seed_offset: int = 0,
+) -> list[PairDataset]:
+    """Render ``pairs[baseline]`` pairs per object for each baseline; one dataset each."""
+    out = []
+    ids = [r.mesh_id for r in objects]
+    for baseline, count in pairs.items():
+        if not count:
+            continue
+        conf = merge(DEFAULT_RENDER_CONF, render)
+        conf["pairs_per_mesh"] = int(count)
+        conf["camera"]["baseline"] = list(parse_baseline(baseline))
+        conf["seed"] = int(conf["seed"]) + seed_offset
+        folder = render_dir(cache, meshes, conf)
+        summary = run_render(meshes, folder, conf, progress=progress, mesh_ids=ids)
+        if summary.failed_pairs:
+            log.warning("%d pairs could not be rendered: %s", len(summary.failed_pairs),
+                        summary.failed_pairs[:3])  # fmt: skip
+        out.append(PairDataset(folder, mesh_ids=ids))
     return out

@@ -11,8 +11,6 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import time
 from pathlib import Path
@@ -27,18 +25,16 @@ from adapt.checkpoints import (
     default_base,
     load_base,
 )
-from adapt.data import FrozenFeatures, MatchingPairs, collate, resolve_device
+from adapt.data import FrozenFeatures, MatchingPairs, collate, render_sets, resolve_device
 from adapt.evaluation.evaluate import EvalResult, evaluate_pairs, matcher_fn
 from adapt.evaluation.pose import PoseEstimator
 from adapt.models import MATCHERS, get_matcher
 from adapt.recipe import recipe_schema
 from adapt.training import Trainer
-from synth.cameras import parse_baseline
 from synth.config import ConfigError, merge
-from synth.dataset import PairDataset
 from synth.gt import KeypointLabeler
 from synth.meshes import MeshError, MeshRecord, load_mesh, scan_meshes
-from synth.pipeline import DEFAULT_RENDER_CONF, render_identity, run_render
+from synth.pipeline import DEFAULT_RENDER_CONF
 
 log = logging.getLogger("adapt.finetune")
 
@@ -154,41 +150,6 @@ def check_loadable(records: list[MeshRecord]) -> tuple[list[MeshRecord], dict[st
 
 
 # ----------------------------------------------------------------------------- rendering
-def render_dir(cache: Path, meshes: Path, render_conf: dict) -> Path:
-    key = json.dumps(
-        {"meshes": str(meshes.resolve()), "render": render_identity(render_conf)}, sort_keys=True
-    )
-    return cache / "renders" / hashlib.sha256(key.encode()).hexdigest()[:16]
-
-
-def render_sets(
-    meshes: Path,
-    objects: list[MeshRecord],
-    render: dict,
-    pairs: dict[str, int],
-    cache: Path,
-    progress: bool,
-    seed_offset: int = 0,
-) -> list[PairDataset]:
-    """Render ``pairs[baseline]`` pairs per object for each baseline; one dataset each."""
-    out = []
-    ids = [r.mesh_id for r in objects]
-    for baseline, count in pairs.items():
-        if not count:
-            continue
-        conf = merge(DEFAULT_RENDER_CONF, render)
-        conf["pairs_per_mesh"] = int(count)
-        conf["camera"]["baseline"] = list(parse_baseline(baseline))
-        conf["seed"] = int(conf["seed"]) + seed_offset
-        folder = render_dir(cache, meshes, conf)
-        summary = run_render(meshes, folder, conf, progress=progress, mesh_ids=ids)
-        if summary.failed_pairs:
-            log.warning("%d pairs could not be rendered: %s", len(summary.failed_pairs),
-                        summary.failed_pairs[:3])  # fmt: skip
-        out.append(PairDataset(folder, mesh_ids=ids))
-    return out
-
-
 # ----------------------------------------------------------------------------- validation
 def pose_validation(pairs: MatchingPairs, estimator: PoseEstimator, device, progress: bool):
     """``validate(model)`` for the trainer: pose accuracy on the validation pairs."""

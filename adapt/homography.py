@@ -40,6 +40,7 @@ from torch.utils.data import Dataset
 from synth.config import ConfigError, merge
 from synth.gt import MatchLabels, check_label_thresholds
 from synth.labels_2d import in_frame_status, label_from_warps
+from synth.photos import DEBIAN_PHOTO_PACKAGES, DEBIAN_ROOT, PhotoCorpusError, debian_photos
 
 #: Corner perturbation (pixels at ``reference_width`` 640) of the paper's synthetic datasets.
 PRESETS: dict[str, float] = {"sh100": 100.0, "sh200": 200.0}
@@ -99,16 +100,21 @@ def _as_rgb_uint8(img: np.ndarray) -> np.ndarray:
 
 
 class ImageSource:
-    """Named RGB uint8 images from a folder or from scikit-image's bundled photos.
+    """Named RGB uint8 images from a folder, Debian's photo corpus or scikit-image's photos.
 
     Args:
-        source: a folder, or ``"skimage"``.
+        source: a folder, ``"debian"`` (:data:`synth.photos.DEBIAN_PHOTOS`, installed by
+            ``make pretrain-data``) or ``"skimage"``.
         memory: how many decoded images to keep in memory (LRU).
+        max_side: images whose longer side exceeds this many pixels are downscaled (area
+            interpolation) on load: wallpapers of 5120 x 2880 would hold 44 MB each in memory,
+            and the pairs are views of a few hundred pixels anyway.
     """
 
-    def __init__(self, source: str | Path, memory: int = 64) -> None:
+    def __init__(self, source: str | Path, memory: int = 64, max_side: int = 1600) -> None:
         self.source = str(source)
         self.memory = int(memory)
+        self.max_side = int(max_side)
         self._lru: OrderedDict[str, np.ndarray] = OrderedDict()
         if self.source == "skimage":
             self.kind = "skimage"
@@ -120,10 +126,17 @@ class ImageSource:
                 raise ImageSourceError(
                     "--images skimage needs scikit-image: pip install 'omniglue-adapt[pretrain]'"
                 ) from e
+        elif self.source == "debian":
+            try:
+                photos = debian_photos(strict=True)
+            except PhotoCorpusError as e:
+                raise ImageSourceError(str(e)) from e
+            self.kind, self.root = "debian", DEBIAN_ROOT
+            self.names = [p.relative_to(DEBIAN_ROOT).as_posix() for p in photos]
         else:
             root = Path(source)
             if not root.is_dir():
-                raise ImageSourceError(f"--images {root} is not a folder (or 'skimage')")
+                raise ImageSourceError(f"--images {root} is not a folder (or 'debian', 'skimage')")
             self.kind, self.root = "folder", root
             self.names = sorted(
                 p.relative_to(root).as_posix()
@@ -142,7 +155,13 @@ class ImageSource:
             import skimage
 
             return {"kind": "skimage", "version": skimage.__version__}
-        return {"kind": "folder", "path": str(self.root)}
+        if self.kind == "debian":
+            return {
+                "kind": "debian",
+                "packages": list(DEBIAN_PHOTO_PACKAGES),
+                "max_side": self.max_side,
+            }
+        return {"kind": "folder", "path": str(self.root), "max_side": self.max_side}
 
     def load(self, name: str) -> np.ndarray:
         """The ``H x W x 3`` uint8 RGB image called ``name``."""
@@ -165,6 +184,10 @@ class ImageSource:
                 code = cv2.COLOR_BGRA2RGBA if data.shape[2] == 4 else cv2.COLOR_BGR2RGB
                 data = cv2.cvtColor(data, code)
             img = data
+            scale = self.max_side / max(img.shape[:2])
+            if scale < 1:
+                size = (round(img.shape[1] * scale), round(img.shape[0] * scale))
+                img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
         img = _as_rgb_uint8(img)
         if self.memory > 0:
             self._lru[name] = img

@@ -26,6 +26,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 
@@ -36,7 +37,7 @@ from adapt.checkpoints import (
     checkpoint_weights,
     load_base,
 )
-from adapt.data import FrozenFeatures, collate, resolve_device
+from adapt.data import FrozenFeatures, MatchingPairs, collate, render_sets, resolve_device
 from adapt.evaluation.metrics import match_precision_recall
 from adapt.homography import (
     HOMOGRAPHY_DEFAULTS,
@@ -49,11 +50,15 @@ from adapt.homography import (
 )
 from adapt.megadepth import MEGADEPTH_DEFAULTS, MEGADEPTH_LABELS, MegaDepthPairs
 from adapt.models import MATCHERS, get_matcher
+from adapt.models.warm_start import lightglue_state, warm_start_from_lightglue
 from adapt.training import Trainer, load_weights, read_card, save_weights
 from adapt.training.engine import derive_seed
 from adapt.weights import sha256_file
 from synth.config import ConfigError, deep_update, load_recipe, merge, parse_overrides
 from synth.gt import KeypointLabeler
+from synth.meshes import scan_meshes
+from synth.pipeline import DEFAULT_RENDER_CONF
+from synth.procedural import write_scene_meshes
 
 log = logging.getLogger("adapt.pretrain")
 
@@ -71,6 +76,25 @@ DATA_DEFAULTS: dict[str, Any] = {
     "memory_items": 2000,  # finished homography items kept in memory per process (0 = off)
     "homography": HOMOGRAPHY_DEFAULTS,
     "megadepth": MEGADEPTH_DEFAULTS,
+    "scenes": {
+        # a folder written by `adapt scenes` (meshes/ and backgrounds/), --scenes DIR
+        "root": None,
+        "val_scenes": 8,  # held-out scenes for validation (the last ones by split_seed)
+        # rendered pairs per scene and baseline range (degrees): Easy..Hard, as MegaDepth's role
+        "pairs": {"15,45": 4, "45,60": 2, "60,90": 4},
+        "val_pairs": {"15,45": 2, "60,90": 2},
+        "train_keypoints": None,  # train on the top-k keypoints (None: all)
+        "render": {
+            "camera": {
+                "width": 640,
+                "height": 480,
+                "fill_fraction": [0.5, 0.9],
+                "scale_jitter": 0.15,
+            },
+            "background": {"kind": "images"},  # image_dir: root/backgrounds
+            "min_correspondences": 2000,
+        },
+    },
 }
 
 LABEL_DEFAULTS: dict[str, Any] = {
@@ -93,6 +117,9 @@ def pretrain_schema() -> dict[str, Any]:
         "features": {"__open__": True, **FrozenFeatures.default_conf},
         "labels": LABEL_DEFAULTS,
         "matcher": {"__open__": True, "name": "omniglue", "size": "cpu-small"},
+        # scratch | lightglue: copy LightGlue's layers of the same shape (adapt.models.warm_start;
+        # needs size: paper and the features' bundled LightGlue); ignored with --base
+        "init": {"source": "scratch", "weights": None},
         "train": {**Trainer.default_conf, "best_metric": "f1", "best_mode": "max"},
         "eval": {"batch_size": 8},
     }
@@ -197,7 +224,10 @@ def match_metrics(
 
 # ----------------------------------------------------------------------------- data
 def build_sets(
-    conf: dict[str, Any], features: FrozenFeatures, splits: tuple[str, ...] = ("train", "val")
+    conf: dict[str, Any],
+    features: FrozenFeatures,
+    splits: tuple[str, ...] = ("train", "val"),
+    progress: bool = True,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """The datasets of ``splits`` and a description of the data for the card."""
     data = conf["data"]
@@ -238,6 +268,8 @@ def build_sets(
             "pairs_per_image": per,
             "seed": data["seed"],
         }
+    elif source == "scenes":
+        sets, desc = scene_sets(conf, features, splits, progress)
     elif source == "megadepth":
         mconf = data["megadepth"]
         labeler = KeypointLabeler(labeler_conf(conf["labels"], MEGADEPTH_LABELS))
@@ -252,8 +284,106 @@ def build_sets(
             "labels": labeler.conf,
         }
     else:
-        raise ConfigError(f"data.source must be homography or megadepth, got {source!r}")
+        raise ConfigError(f"data.source must be homography, scenes or megadepth, got {source!r}")
     return sets, desc
+
+
+def scene_sets(
+    conf: dict[str, Any], features: FrozenFeatures, splits: tuple[str, ...], progress: bool = True
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Rendered pairs of the procedural scenes under ``data.scenes.root`` (``adapt scenes``),
+    labelled from depth exactly like target-domain pairs; ``test`` uses the validation scenes
+    with other seeds."""
+    data, sconf = conf["data"], conf["data"]["scenes"]
+    if not sconf["root"]:
+        raise PretrainError("no scenes: pass --scenes DIR (a folder written by `adapt scenes`)")
+    root = Path(sconf["root"])
+    meshes, backgrounds = root / "meshes", root / "backgrounds"
+    if not meshes.is_dir() or not backgrounds.is_dir():
+        raise PretrainError(
+            f"--scenes {root} holds no meshes/ and backgrounds/; write it with "
+            f"`adapt scenes --out {root}`"
+        )
+    records = scan_meshes(meshes)
+    order = np.random.default_rng(int(data["split_seed"])).permutation(len(records))
+    n_val = int(sconf["val_scenes"])
+    if not 0 <= n_val < len(records):
+        raise ConfigError(f"data.scenes.val_scenes must be in [0, {len(records) - 1}], got {n_val}")
+    held = {records[i].mesh_id for i in order[len(records) - n_val :]}
+    objects = {
+        "train": [r for r in records if r.mesh_id not in held],
+        "val": [r for r in records if r.mesh_id in held],
+    }
+    objects["test"] = objects["val"]
+    render = merge(DEFAULT_RENDER_CONF, sconf["render"])
+    render["background"]["image_dir"] = str(backgrounds.resolve())
+    labeler = KeypointLabeler(labeler_conf(conf["labels"], {}))
+    cache = Path(data["cache_dir"])
+    offsets = {"train": 0, "val": 1000, "test": 2000}
+    sets = {}
+    for s in splits:
+        pairs = sconf["pairs"] if s == "train" else sconf["val_pairs"]
+        rendered = render_sets(meshes, objects[s], render, pairs, cache, progress, offsets[s])
+        top_k = sconf["train_keypoints"] if s == "train" else None
+        sets[s] = MatchingPairs(rendered, features, labeler, max_keypoints=top_k)
+    desc = {
+        "source": "scenes",
+        "root": str(root),
+        "corpus": json.loads((root / "scenes.json").read_text())
+        if (root / "scenes.json").is_file()
+        else None,
+        "split": {s: [r.mesh_id for r in objects[s]] for s in splits},
+        "pairs": {s: len(d) for s, d in sets.items()},
+        "pairs_per_scene": {"train": sconf["pairs"], "val": sconf["val_pairs"]},
+        "render": render,
+        "labels": labeler.conf,
+    }
+    return sets, desc
+
+
+def write_scene_corpus(
+    out: str | Path,
+    images: str,
+    n: int,
+    seed: int = 0,
+    val_images: float = 3,
+    test_images: float = 3,
+    split_seed: int = 0,
+    max_side: int = 1024,
+) -> dict[str, Any]:
+    """``out/meshes`` (``n`` photo-textured scenes) and ``out/backgrounds`` from ``images``.
+
+    Only the *training* photos of the homography split (the same ``val_images``,
+    ``test_images`` and ``split_seed`` as the homography stages) texture the scenes and fill the
+    backgrounds, so the SH100/SH200 test photos stay unseen by every stage. Writes
+    ``out/scenes.json`` describing the corpus; idempotent.
+    """
+    out = Path(out)
+    src = ImageSource(images, max_side=max_side)
+    names = split_names(src.names, val_images, test_images, split_seed)["train"]
+    photos = [src.load(name) for name in names]
+    write_scene_meshes(out / "meshes", photos, n, seed)
+    bg = out / "backgrounds"
+    bg.mkdir(parents=True, exist_ok=True)
+    for name, img in zip(names, photos):
+        path = bg / (name.replace("/", "_").rsplit(".", 1)[0] + ".jpg")
+        if not path.is_file():
+            cv2.imwrite(
+                str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95]
+            )
+    info = {
+        "images": src.describe(),
+        "photos": names,
+        "held_out": {
+            "val_images": val_images,
+            "test_images": test_images,
+            "split_seed": split_seed,
+        },
+        "scenes": n,
+        "seed": seed,
+    }
+    (out / "scenes.json").write_text(json.dumps(info, indent=2) + "\n")
+    return info
 
 
 def _stage_summary(card: Mapping[str, Any], sha: str | None) -> dict[str, Any]:
@@ -312,8 +442,23 @@ class PretrainJob:
             self.history = list(bcard.get("history") or []) + [
                 _stage_summary(bcard, self.base_entry["sha256"])
             ]
-        else:
+        elif conf["init"]["source"] == "lightglue":
+            feats = conf["features"]["extractor"]["name"]
+            state = lightglue_state(feats, conf["init"]["weights"])
+            copied = warm_start_from_lightglue(self.model, state)
+            self.base_entry = {
+                "kind": "warm-start",
+                "from": f"lightglue-{feats}",
+                "weights": str(conf["init"]["weights"] or "bundled"),
+                "copied": copied,
+                "seed": int(conf["train"]["seed"]),
+            }
+        elif conf["init"]["source"] == "scratch":
             self.base_entry = {"kind": "scratch", "seed": int(conf["train"]["seed"])}
+        else:
+            raise ConfigError(
+                f"init.source must be scratch or lightglue, got {conf['init']['source']!r}"
+            )
         fconf = dict(conf["features"])
         fconf["cache_dir"] = fconf.get("cache_dir") or str(
             Path(conf["data"]["cache_dir"]) / "features"
@@ -325,7 +470,7 @@ class PretrainJob:
                 "is none; set features.guidance.name=dinov2 or matcher.guidance=none"
             )
         self.device = resolve_device(conf["train"]["device"])
-        self.sets, self.data_desc = build_sets(conf, self.features, ("train", "val"))
+        self.sets, self.data_desc = build_sets(conf, self.features, ("train", "val"), progress)
         if len(self.sets["train"]) == 0:
             raise PretrainError("no training pairs (check pairs_per_image and the image split)")
 
@@ -414,7 +559,7 @@ def evaluate_checkpoint(
     load_weights(checkpoint_weights(ckpt, which), model, strict=True)
     device = resolve_device(conf["train"]["device"])
     model = model.to(device)
-    sets, desc = build_sets(conf, features, (split,))
+    sets, desc = build_sets(conf, features, (split,), progress)
     trained = ((card.get("data") or {}).get("split") or {}).get("train")
     if trained is not None and desc.get("split") is not None:
         leak = set(trained) & set(desc["split"][split])

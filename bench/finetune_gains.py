@@ -20,11 +20,11 @@ import numpy as np
 
 from adapt.checkpoints import build_matcher, checkpoint_card, checkpoint_weights
 from adapt.cli import configure_cpu_runtime
-from adapt.data import FrozenFeatures, MatchingPairs, resolve_device
+from adapt.data import FrozenFeatures, MatchingPairs, render_sets, resolve_device
 from adapt.evaluation.evaluate import evaluate_pairs, matcher_fn
 from adapt.evaluation.metrics import paired_difference, resolvable_difference
 from adapt.evaluation.pose import PoseEstimator
-from adapt.finetune import FinetuneJob, render_sets
+from adapt.finetune import FinetuneJob
 from adapt.models import get_matcher
 from adapt.recipe import build_config
 from adapt.training.checkpoint import load_weights

@@ -22,8 +22,8 @@ import time
 from pathlib import Path
 
 from adapt.cli import configure_cpu_runtime
-from adapt.data import MatchingPairs
-from adapt.finetune import FinetuneJob, render_sets
+from adapt.data import MatchingPairs, render_sets
+from adapt.finetune import FinetuneJob
 from adapt.recipe import build_config
 from synth.gt import KeypointLabeler
 

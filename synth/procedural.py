@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from io import BytesIO, StringIO
 from pathlib import Path
@@ -25,6 +26,9 @@ import cv2
 import numpy as np
 import trimesh
 from PIL import Image
+
+#: ``texture(rng, size)`` -> ``size x size x 3`` uint8 texture atlas of one object.
+TextureSource = Callable[[np.random.Generator, int], np.ndarray]
 
 #: Shape kinds written by :func:`write_demo_meshes`, in rotation; also the category names.
 KINDS = ("box", "sphere", "cylinder", "torus", "capsule", "mug")
@@ -385,6 +389,7 @@ def textured_box(
     rng: np.random.Generator,
     extents: tuple[float, float, float] = (1.0, 0.7, 0.5),
     texture_size: int = TEXTURE_SIZE,
+    texture: TextureSource = procedural_texture,
 ) -> trimesh.Trimesh:
     """A box with side lengths ``extents`` (scene units), centred at the origin; each of the six
     faces is its own undistorted texture region; sharp edges (per-face normals)."""
@@ -403,7 +408,7 @@ def textured_box(
             normal[axis] = sign
             param = np.stack([p[:, u_ax] * sign, p[:, v_ax]], 1)  # sign: not mirrored
             charts.append(_Chart(p, np.tile(normal, (len(p), 1)), _grid_faces(n, n), param))
-    return _assemble(charts, procedural_texture(rng, texture_size))
+    return _assemble(charts, texture(rng, texture_size))
 
 
 def textured_icosphere(
@@ -411,6 +416,7 @@ def textured_icosphere(
     subdivisions: int = 3,
     axes: tuple[float, float, float] = (1.0, 1.0, 1.0),
     texture_size: int = TEXTURE_SIZE,
+    texture: TextureSource = procedural_texture,
 ) -> trimesh.Trimesh:
     """An icosphere scaled to an ellipsoid with semi-axes ``axes``, cube-map charted: faces are
     grouped by the dominant axis of their normal and projected orthographically onto that
@@ -435,7 +441,7 @@ def textured_icosphere(
             sign = 1.0 if pos else -1.0
             param = np.stack([v[:, u_ax] * sign, v[:, v_ax]], 1)
             charts.append(_Chart(v, normals_all[used], local.reshape(-1, 3), param))
-    return _assemble(charts, procedural_texture(rng, texture_size))
+    return _assemble(charts, texture(rng, texture_size))
 
 
 def textured_cylinder(
@@ -444,6 +450,7 @@ def textured_cylinder(
     height: float = 1.0,
     segments: int = 64,
     texture_size: int = TEXTURE_SIZE,
+    texture: TextureSource = procedural_texture,
 ) -> trimesh.Trimesh:
     """A closed cylinder along z, centred: the side unrolled exactly, two disc caps."""
     zs = np.linspace(-height / 2, height / 2, 5)
@@ -452,7 +459,7 @@ def textured_cylinder(
         _disc(radius, height / 2, True, segments),
         _disc(radius, -height / 2, False, segments),
     ]
-    return _assemble(charts, procedural_texture(rng, texture_size))
+    return _assemble(charts, texture(rng, texture_size))
 
 
 def textured_torus(
@@ -461,6 +468,7 @@ def textured_torus(
     minor: float = 0.35,
     segments: tuple[int, int] = (64, 32),
     texture_size: int = TEXTURE_SIZE,
+    texture: TextureSource = procedural_texture,
 ) -> trimesh.Trimesh:
     """A torus around z: charts (theta * major, phi * minor); length distortion is
     (major + minor cos phi) / major, i.e. within +-35 % for the default radii."""
@@ -469,7 +477,7 @@ def textured_torus(
     r = major + minor * np.cos(phi)
     z = minor * np.sin(phi)
     charts = _revolve(r, z, np.cos(phi), np.sin(phi), n_theta, phi * minor, unroll_radius=major)
-    return _assemble(charts, procedural_texture(rng, texture_size))
+    return _assemble(charts, texture(rng, texture_size))
 
 
 def _hemisphere(radius: float, z0: float, up: bool, n_theta: int) -> _Chart:
@@ -493,6 +501,7 @@ def textured_capsule(
     height: float = 1.0,
     segments: int = 48,
     texture_size: int = TEXTURE_SIZE,
+    texture: TextureSource = procedural_texture,
 ) -> trimesh.Trimesh:
     """A capsule along z: cylinder of length ``height`` with hemispherical ends."""
     zs = np.linspace(-height / 2, height / 2, 5)
@@ -501,7 +510,7 @@ def textured_capsule(
         _hemisphere(radius, height / 2, True, segments),
         _hemisphere(radius, -height / 2, False, segments),
     ]
-    return _assemble(charts, procedural_texture(rng, texture_size))
+    return _assemble(charts, texture(rng, texture_size))
 
 
 def textured_mug(
@@ -511,6 +520,7 @@ def textured_mug(
     wall: float = 0.04,
     segments: int = 64,
     texture_size: int = TEXTURE_SIZE,
+    texture: TextureSource = procedural_texture,
 ) -> trimesh.Trimesh:
     """An open mug: outer and inner walls, rim, inner and outer bottom, and a handle (a bent
     tube whose ends are buried in the wall, between its two surfaces)."""
@@ -547,24 +557,141 @@ def textured_mug(
             param.reshape(-1, 2),
         )
     )
-    return _assemble(charts, procedural_texture(rng, texture_size))
+    return _assemble(charts, texture(rng, texture_size))
 
 
-def demo_mesh(kind: str, rng: np.random.Generator) -> trimesh.Trimesh:
+def demo_mesh(
+    kind: str, rng: np.random.Generator, texture: TextureSource = procedural_texture
+) -> trimesh.Trimesh:
     """A shape of ``kind`` (one of :data:`KINDS`) with random proportions and texture."""
+    t = {"texture": texture}
     if kind == "box":
-        return textured_box(rng, tuple(rng.uniform(0.45, 1.0, 3)))
+        return textured_box(rng, tuple(rng.uniform(0.45, 1.0, 3)), **t)
     if kind == "sphere":
-        return textured_icosphere(rng, 3, tuple(rng.uniform(0.75, 1.0, 3)))
+        return textured_icosphere(rng, 3, tuple(rng.uniform(0.75, 1.0, 3)), **t)
     if kind == "cylinder":
-        return textured_cylinder(rng, rng.uniform(0.3, 0.5), rng.uniform(0.7, 1.2))
+        return textured_cylinder(rng, rng.uniform(0.3, 0.5), rng.uniform(0.7, 1.2), **t)
     if kind == "torus":
-        return textured_torus(rng, 1.0, rng.uniform(0.25, 0.45))
+        return textured_torus(rng, 1.0, rng.uniform(0.25, 0.45), **t)
     if kind == "capsule":
-        return textured_capsule(rng, rng.uniform(0.3, 0.45), rng.uniform(0.5, 1.0))
+        return textured_capsule(rng, rng.uniform(0.3, 0.45), rng.uniform(0.5, 1.0), **t)
     if kind == "mug":
-        return textured_mug(rng, rng.uniform(0.35, 0.45), 1.0)
+        return textured_mug(rng, rng.uniform(0.35, 0.45), 1.0, **t)
     raise ValueError(f"unknown demo shape {kind!r}; valid: {', '.join(KINDS)}")
+
+
+# --------------------------------------------------------------------------------------------
+# Scenes of several photo-textured objects (the 3D stage of pretraining)
+# --------------------------------------------------------------------------------------------
+
+
+def photo_texture(photos: Sequence[np.ndarray]) -> TextureSource:
+    """A texture source that crops a random square of a random photo (area-resized).
+
+    Args:
+        photos: RGB uint8 images, each at least 64 px on its shorter side.
+    """
+    if not photos:
+        raise ValueError("photo_texture needs at least one photo")
+
+    def texture(rng: np.random.Generator, size: int) -> np.ndarray:
+        img = photos[int(rng.integers(len(photos)))]
+        h, w = img.shape[:2]
+        side = max(16, int(min(h, w) * rng.uniform(0.3, 1.0)))
+        y0, x0 = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
+        crop = img[y0 : y0 + side, x0 : x0 + side]
+        interp = cv2.INTER_AREA if side > size else cv2.INTER_LINEAR
+        return np.ascontiguousarray(cv2.resize(crop, (size, size), interpolation=interp))
+
+    return texture
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    return trimesh.transformations.quaternion_matrix(q)
+
+
+def scene_mesh(
+    rng: np.random.Generator, texture: TextureSource, n_objects: tuple[int, int] = (2, 4)
+) -> trimesh.Trimesh:
+    """Several procedural shapes, randomly posed and touching or overlapping, as one mesh.
+
+    Each shape has its own texture (one ``texture`` draw); the atlases are tiled into one square
+    texture (a 2 x 2 grid of tiles holds up to 4 objects) and the UVs moved into each tile, so
+    the scene is one OBJ + MTL + PNG that the renderer and ``synth.meshes`` read like any scan.
+    Shapes sit within about one unit of the centre, so views see them occlude each other.
+    """
+    k = int(rng.integers(n_objects[0], n_objects[1] + 1))
+    grid = math.ceil(math.sqrt(k))
+    parts, tiles = [], []
+    for i in range(k):
+        kind = KINDS[int(rng.integers(len(KINDS)))]
+        part = demo_mesh(kind, rng, texture)
+        scale = rng.uniform(0.5, 1.0)
+        offset = rng.uniform(-0.8, 0.8, 3) if i else np.zeros(3)
+        transform = _random_rotation(rng)
+        transform[:3, :3] *= scale
+        transform[:3, 3] = offset
+        normals = part.vertex_normals @ transform[:3, :3].T
+        part.apply_transform(transform)
+        part.vertex_normals = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+        parts.append(part)
+        tiles.append(np.asarray(part.visual.material.image.convert("RGB")))
+    size = tiles[0].shape[0]
+    atlas = np.zeros((grid * size, grid * size, 3), np.uint8)
+    uvs, vertices, normals, faces, offset = [], [], [], [], 0
+    for i, (part, tile) in enumerate(zip(parts, tiles)):
+        row, col = divmod(i, grid)
+        # OBJ UVs have v up: tile row 0 is the top of the image, i.e. the highest v.
+        atlas[row * size : (row + 1) * size, col * size : (col + 1) * size] = tile
+        uv = np.asarray(part.visual.uv, np.float64)
+        uvs.append((uv + [col, grid - 1 - row]) / grid)
+        vertices.append(part.vertices)
+        normals.append(part.vertex_normals)
+        faces.append(part.faces + offset)
+        offset += len(part.vertices)
+    material = trimesh.visual.material.SimpleMaterial(
+        image=Image.fromarray(atlas), diffuse=[255, 255, 255, 255], name=_MTL_NAME
+    )
+    visual = trimesh.visual.TextureVisuals(uv=np.concatenate(uvs), material=material)
+    mesh = trimesh.Trimesh(
+        np.concatenate(vertices), np.concatenate(faces), visual=visual, process=False,
+        validate=False,
+    )  # fmt: skip
+    mesh.vertex_normals = np.concatenate(normals)
+    return mesh
+
+
+def write_scene_meshes(
+    out_dir: str | Path,
+    photos: Sequence[np.ndarray],
+    n: int,
+    seed: int = 0,
+    n_objects: tuple[int, int] = (2, 4),
+) -> list[Path]:
+    """Write ``n`` scenes of photo-textured shapes as ``out_dir/scene/scene_<i>/{model.obj,
+    model.mtl, texture.png}`` (the "obj" layout; category ``scene``).
+
+    Scene ``i`` is drawn from ``default_rng([seed, i])``: byte-identical for the same photos and
+    seed, independent of ``n``; finished scenes are skipped (files are renamed into place).
+    """
+    out_dir = Path(out_dir)
+    texture = photo_texture(photos)
+    folders = []
+    for i in range(n):
+        folder = out_dir / "scene" / f"scene_{i:04d}"
+        folders.append(folder)
+        files = [folder / "texture.png", folder / "model.mtl", folder / "model.obj"]
+        if all(f.is_file() for f in files):
+            continue
+        mesh = scene_mesh(np.random.default_rng([seed, i]), texture, n_objects)
+        folder.mkdir(parents=True, exist_ok=True)
+        header = f"# omniglue-adapt procedural scene, seed {seed}, scene {i}\n"
+        _write_atomic(files[0], _png_bytes(mesh.visual.material.image))
+        _write_atomic(files[1], _mtl_text(header).encode())
+        _write_atomic(files[2], _obj_text(mesh, header, f"scene_{i:04d}").encode())
+    return folders
 
 
 # --------------------------------------------------------------------------------------------

@@ -432,7 +432,7 @@ def render_test_sets(
     meshes: str | Path, objects: Sequence[Any], conf: dict[str, Any], progress: bool
 ) -> list[Any]:
     """Render (or reuse from the cache) the test pairs: one dataset per baseline."""
-    from adapt.finetune import render_sets
+    from adapt.data import render_sets
 
     ev = conf["eval"]
     n = int(ev["pairs_per_object"])

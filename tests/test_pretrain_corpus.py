@@ -1,0 +1,172 @@
+"""The pretraining corpus of the shipped bases: Debian photos, procedural photo-textured scenes
+and their rendered stage, and the warm start from LightGlue."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from kornia.feature.lightglue import LightGlue as KorniaLightGlue
+
+from adapt.cli import main
+from adapt.homography import ImageSource
+from adapt.models import get_matcher
+from adapt.models.attention import dense_attention
+from adapt.models.warm_start import lightglue_state, split_wqkv, warm_start_from_lightglue
+from synth.meshes import load_mesh, scan_meshes
+from synth.photos import DEBIAN_PHOTO_PACKAGES, DEBIAN_PHOTOS, debian_photos
+from synth.procedural import photo_texture, scene_mesh, write_scene_meshes
+
+
+def _photo(h: int, w: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = cv2.resize(rng.integers(0, 256, (h // 8, w // 8, 3), dtype=np.uint8), (w, h))
+    img = cv2.addWeighted(img, 0.6, rng.integers(0, 256, (h, w, 3), dtype=np.uint8), 0.4, 0)
+    return np.ascontiguousarray(img)
+
+
+@pytest.fixture(scope="module")
+def photo_dir(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("photos")
+    for k in range(6):
+        cv2.imwrite(str(root / f"p{k}.png"), _photo(180, 240, k))
+    return root
+
+
+# ----------------------------------------------------------------------------- photos
+def test_debian_corpus_lists_photos_of_known_packages():
+    assert len(DEBIAN_PHOTOS) >= 30
+    assert {p for p, _ in DEBIAN_PHOTOS} == set(DEBIAN_PHOTO_PACKAGES)
+    paths = [f for _, f in DEBIAN_PHOTOS]
+    assert len(set(paths)) == len(paths)
+    assert all(f.startswith("/usr/share/") for f in paths)
+
+
+def test_debian_corpus_missing_names_the_setup_step(monkeypatch):
+    monkeypatch.setattr(
+        "synth.photos.DEBIAN_PHOTOS", (("no-such-package", "/usr/share/none/x.jpg"),)
+    )
+    with pytest.raises(FileNotFoundError, match="make pretrain-data"):
+        debian_photos(strict=True)
+    assert debian_photos(strict=False) == []
+
+
+@pytest.mark.skipif(not Path(DEBIAN_PHOTOS[0][1]).is_file(), reason="make pretrain-data not run")
+def test_debian_source_loads_downscaled_photos():
+    src = ImageSource("debian", max_side=800)
+    assert len(src) == len(DEBIAN_PHOTOS)
+    img = src.load(src.names[0])
+    assert img.dtype == np.uint8 and img.ndim == 3 and max(img.shape[:2]) <= 800
+
+
+def test_folder_images_are_downscaled_to_max_side(tmp_path):
+    cv2.imwrite(str(tmp_path / "big.png"), _photo(600, 1000, 0))
+    cv2.imwrite(str(tmp_path / "small.png"), _photo(90, 120, 1))
+    src = ImageSource(tmp_path, max_side=500)
+    assert src.load("big.png").shape == (300, 500, 3)
+    assert src.load("small.png").shape == (90, 120, 3)
+
+
+# ----------------------------------------------------------------------------- scenes
+def test_scene_mesh_tiles_each_object_texture(photo_dir):
+    photos = [cv2.imread(str(p))[..., ::-1].copy() for p in sorted(photo_dir.glob("*.png"))]
+    rng = np.random.default_rng(0)
+    mesh = scene_mesh(rng, photo_texture(photos), n_objects=(3, 3))
+    uv = np.asarray(mesh.visual.uv)
+    assert uv.min() >= 0 and uv.max() <= 1
+    atlas = np.asarray(mesh.visual.material.image)
+    assert atlas.shape[0] == atlas.shape[1] == 2 * 512  # 3 objects -> a 2 x 2 grid of tiles
+    # every face's UVs stay inside one tile (no texture bleeds across objects)
+    tile = np.floor(uv[mesh.faces] * 2 - 1e-9).astype(int)
+    assert (tile == tile[:, :1]).all()
+    assert len(np.unique(tile[:, 0], axis=0)) == 3
+    assert np.allclose(np.linalg.norm(mesh.vertex_normals, axis=1), 1, atol=1e-5)
+
+
+def test_scene_meshes_are_deterministic_and_load(photo_dir, tmp_path):
+    photos = [cv2.imread(str(p))[..., ::-1].copy() for p in sorted(photo_dir.glob("*.png"))]
+    a = write_scene_meshes(tmp_path / "a", photos, 2, seed=3)
+    b = write_scene_meshes(tmp_path / "b", photos, 2, seed=3)
+    for fa, fb in zip(a, b):
+        for name in ("model.obj", "texture.png"):
+            assert (fa / name).read_bytes() == (fb / name).read_bytes()
+    records = scan_meshes(tmp_path / "a")
+    assert [r.category for r in records] == ["scene", "scene"]
+    loaded = load_mesh(records[0])
+    assert len(loaded.mesh.faces) > 100
+
+
+def test_scene_stage_renders_labels_and_trains(photo_dir, tmp_path, capsys):
+    """`adapt scenes` then `adapt pretrain --scenes`: rendered pairs labelled from depth, the
+    held-out photos of the homography split left out of textures and backgrounds."""
+    out = tmp_path / "scenes"
+    assert main(["scenes", "--out", str(out), "--images", str(photo_dir), "--n", "3",
+                 "--val-images", "1", "--test-images", "1"]) == 0  # fmt: skip
+    info = json.loads((out / "scenes.json").read_text())
+    assert len(info["photos"]) == 4 and len(list((out / "backgrounds").glob("*.jpg"))) == 4
+    run = tmp_path / "run"
+    args = [
+        "pretrain", "--scenes", str(out), "--matcher", "superglue", "--out", str(run), "--quiet",
+        "--recipe", "pretrain_base_scenes",
+        "data.scenes.val_scenes=1", "data.scenes.pairs={'15,45': 1, '45,60': 0, '60,90': 1}",
+        "data.scenes.val_pairs={'15,45': 1, '60,90': 0}",
+        "data.scenes.render.min_correspondences=100",
+        "data.scenes.render.camera.width=160", "data.scenes.render.camera.height=120",
+        f"data.cache_dir={tmp_path / 'cache'}", "features.extractor.max_keypoints=64",
+        "matcher.size=cpu-small", "matcher.dim=32", "matcher.n_layers=1", "init.source=scratch",
+        "matcher.sinkhorn_iters=10", "train.steps=2", "train.val_every=2", "train.device=cpu",
+    ]  # fmt: skip
+    assert main(args) == 0
+    card = json.loads((run / "card.json").read_text())
+    assert card["data"]["source"] == "scenes"
+    assert card["data"]["pairs"] == {"train": 4, "val": 1}
+    assert len(card["data"]["split"]["val"]) == 1
+    assert card["data"]["render"]["background"]["kind"] == "images"
+    assert "val/f1" in (run / "metrics.jsonl").read_text()
+
+
+# ----------------------------------------------------------------------------- warm start
+def test_split_wqkv_matches_kornia_head_layout():
+    torch.manual_seed(0)
+    net = KorniaLightGlue(features=None, input_dim=32, descriptor_dim=32, num_heads=4, n_layers=1)
+    attn = net.transformers[0].self_attn
+    x = torch.randn(1, 7, 32)
+    qkv = attn.Wqkv(x).unflatten(-1, (4, -1, 3)).transpose(1, 2)  # kornia's own split
+    ws = split_wqkv(attn.Wqkv.weight, 4)
+    bs = split_wqkv(attn.Wqkv.bias, 4)
+    for j in range(3):
+        ours = F.linear(x, ws[j], bs[j]).unflatten(-1, (4, -1)).transpose(1, 2)
+        assert torch.allclose(ours, qkv[..., j], atol=1e-6)
+
+
+def test_warm_start_copies_lightglue_cross_attention():
+    state = lightglue_state("aliked")
+    model = get_matcher("omniglue", {"size": "paper", "guidance": "none"})
+    copied = warm_start_from_lightglue(model, state)
+    assert "layers.8" in copied and "head.final_proj" in copied
+    assert torch.equal(model.input_proj.weight, state["input_proj.weight"])
+    assert model.pos_encoder[-1].weight.abs().sum() == 0  # positions start switched off
+    # the cross-attention message equals LightGlue's (before the MLP, whose GELU we replace)
+    net = KorniaLightGlue(features=None, input_dim=128)
+    net.load_state_dict({**state, "confidence_thresholds": net.confidence_thresholds})
+    torch.manual_seed(0)
+    x0, x1 = torch.randn(1, 9, 256), torch.randn(1, 11, 256)
+    lg = net.transformers[3].cross_attn
+    qk0, qk1, v1 = lg.to_qk(x0), lg.to_qk(x1), lg.to_v(x1)
+    heads = lambda t: t.unflatten(-1, (4, -1)).transpose(1, 2)  # noqa: E731
+    ref = F.scaled_dot_product_attention(heads(qk0), heads(qk1), heads(v1))
+    ref = lg.to_out(ref.transpose(1, 2).flatten(-2))
+    ca = model.layers[3].cross_attn
+    ours = ca.merge(dense_attention(ca.q(x0), ca.k(x1), ca.v(x1), 4, None))
+    assert torch.allclose(ours, ref, atol=1e-5)
+
+
+def test_warm_start_refuses_other_sizes():
+    model = get_matcher("superglue", {"size": "cpu-small"})
+    with pytest.raises(Exception, match="size: paper"):
+        warm_start_from_lightglue(model, lightglue_state("aliked"))
