@@ -1,9 +1,10 @@
 # Two entry points (see README): `make demo` and `make test`. Both set up what they need.
 VENV ?= .venv
 BIN := $(VENV)/bin
+PYTHON3 ?= python3
 DEMO ?= demo
 
-.PHONY: setup demo test lint format clean-demo
+.PHONY: setup demo test lint format clean-demo pretrain-data
 
 setup:
 	@bash scripts/setup.sh
@@ -20,6 +21,16 @@ demo: setup
 		--baseline easy --preview --quiet
 	$(BIN)/adapt finetune --meshes $(DEMO)/meshes --recipe quick --out $(DEMO)/checkpoint \
 		--resume $(DEMO_CUT)
+
+# The photo corpus of pretraining (synth/photos.py): Debian's wallpaper packages that hold photos.
+# A setup step of its own (root or sudo; ~150 MB), not part of demo or test.
+PHOTO_PKGS = $(shell $(PYTHON3) -c "import sys; sys.path.insert(0, '.'); \
+	from synth.photos import DEBIAN_PHOTO_PACKAGES as p; print(' '.join(p))" 2>/dev/null)
+
+pretrain-data:
+	@test -n "$(PHOTO_PKGS)" || { echo "pretrain-data: cannot read synth/photos.py"; exit 1; }
+	$(if $(filter 0,$(shell id -u)),,sudo) apt-get update -qq
+	$(if $(filter 0,$(shell id -u)),,sudo) apt-get install -y -qq --no-install-recommends $(PHOTO_PKGS)
 
 test: setup lint
 	$(BIN)/python -m pytest -q
