@@ -264,7 +264,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     from adapt.compare import compare_markdown, compare_runs, load_runs
 
     runs = [run for spec in args.runs for run in load_runs(spec)]
-    text = compare_markdown(compare_runs(runs, ref=args.ref, common=args.common))
+    result = compare_runs(runs, ref=args.ref, common=args.common, allow=args.allow or [])
+    text = compare_markdown(result)
     print(text, end="")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -431,6 +432,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("runs", nargs="+", metavar="[NAME=]PATH", help="the first is the reference")
     p.add_argument("--ref", default=None, help="name of the reference run (default: the first)")
+    p.add_argument(
+        "--allow",
+        action="append",
+        metavar="FIELD",
+        help="a protocol field that may differ (e.g. operating_point); repeatable",
+    )
     p.add_argument(
         "--common", action="store_true", help="compare on the shared pairs if the sets differ"
     )

@@ -11,16 +11,18 @@ names another. Each run is compared with the reference on the test pairs both ho
   worse (:func:`clustered_difference`): pairs of one object are not independent;
 - failures and match precision.
 
-Runs must have been evaluated on the same test set: the same pairs (by subset and pair id), the
-same render settings, render seed offset, pose estimator and labels. Otherwise the comparison
-stops and says which setting differs; ``--common`` compares on the shared pairs when only the
-pair *sets* differ (e.g. one run evaluated more pairs per object).
+Runs must have been evaluated under the same protocol (:mod:`adapt.protocol`: features and
+keypoint count, operating point, pose estimator and backend, labels, test-set render spec) and
+on the same pairs (by subset and pair id). Otherwise the comparison stops and names the fields
+that differ (``--allow FIELD`` accepts a difference knowingly); ``--common`` compares on the
+shared pairs when only the pair *sets* differ (e.g. one run evaluated more pairs per object).
 """
 
 from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +33,7 @@ from adapt.evaluation.evaluate import THRESHOLDS
 from adapt.evaluation.metrics import clustered_difference, paired_difference
 from adapt.evaluation.run import RESULTS_FORMAT as EVAL_FORMAT
 from adapt.evaluation.run import restore_pairs, row_key, subset_order
+from adapt.protocol import protocol_differences, recorded_protocol
 from adapt.report import paired_gain, success_by_pair
 from adapt.sweep import RESULTS_FORMAT as SWEEP_FORMAT
 
@@ -47,27 +50,14 @@ class EvalRun:
         name: label in the table.
         source: the results.json it came from.
         pairs: per-pair rows (``subset``, ``pair_id``, ``mesh_id``, ``rot_err``, ...).
-        test_set: what defines the test pairs and their scoring (render settings, seed offset,
-            estimator, labels), compared between runs.
+        protocol: how it was scored (:func:`adapt.protocol.recorded_protocol`), compared
+            between runs.
     """
 
     name: str
     source: Path
     pairs: list[dict[str, Any]]
-    test_set: dict[str, Any]
-
-
-def _test_set(results: dict[str, Any]) -> dict[str, Any]:
-    conf = results.get("config", {})
-    render = {k: v for k, v in conf.get("render", {}).items() if k != "platform"}
-    ev = conf.get("eval", {})
-    return {
-        "render": render,
-        "eval.seed_offset": ev.get("seed_offset"),
-        "eval.pose": ev.get("pose"),
-        "labels": conf.get("labels"),
-        "estimator": results.get("estimator"),
-    }
+    protocol: dict[str, Any]
 
 
 def load_runs(spec: str) -> list[EvalRun]:
@@ -92,32 +82,26 @@ def load_runs(spec: str) -> list[EvalRun]:
     except json.JSONDecodeError as e:
         raise CompareError(f"{file}: not JSON ({e})") from e
     fmt = results.get("format")
-    test_set = _test_set(results)
     if fmt == EVAL_FORMAT:
         label = name or (str(path) if path.is_dir() else str(path.parent))
-        return [EvalRun(label, file, results["pairs"], test_set)]
+        return [EvalRun(label, file, results["pairs"], recorded_protocol(results))]
     if fmt == SWEEP_FORMAT:
         prefix = f"{name}:" if name else ""
-        return [EvalRun(prefix + m["key"], file, m["pairs"], test_set) for m in results["models"]]
+        return [
+            EvalRun(prefix + m["key"], file, m["pairs"], recorded_protocol(results, m))
+            for m in results["models"]
+        ]
     raise CompareError(f"{file}: format {fmt!r} is neither {EVAL_FORMAT!r} nor {SWEEP_FORMAT!r}")
 
 
-def _first_difference(a: Any, b: Any, where: str = "") -> str | None:
-    if isinstance(a, dict) and isinstance(b, dict):
-        for k in sorted(set(a) | set(b)):
-            d = _first_difference(a.get(k), b.get(k), f"{where}.{k}" if where else k)
-            if d:
-                return d
-        return None
-    return None if a == b else f"{where}: {a!r} vs {b!r}"
-
-
-def _check_comparable(ref: EvalRun, run: EvalRun, common: bool) -> None:
-    diff = _first_difference(ref.test_set, run.test_set)
-    if diff:
+def _check_comparable(ref: EvalRun, run: EvalRun, common: bool, allow: Sequence[str] = ()) -> None:
+    diffs = protocol_differences(ref.protocol, run.protocol, allow)
+    if diffs:
+        shown = "; ".join(diffs[:6]) + (f"; and {len(diffs) - 6} more" if len(diffs) > 6 else "")
         raise CompareError(
-            f"{run.name} and {ref.name} were not evaluated on the same test set ({diff}); "
-            "rerun `adapt eval` with the same recipe, render settings and test objects"
+            f"{run.name} and {ref.name} were evaluated under different protocols ({shown}); "
+            "rerun `adapt eval` with the same recipe and eval settings (e.g. the same "
+            "eval.match_threshold), or pass --allow FIELD to compare across that field"
         )
     a, b = {row_key(p) for p in ref.pairs}, {row_key(p) for p in run.pairs}
     if a != b and not common:
@@ -146,7 +130,7 @@ def _failures_precision(rows: list[dict[str, Any]]) -> tuple[int, float]:
 
 
 def compare_runs(
-    runs: list[EvalRun], ref: str | None = None, common: bool = False
+    runs: list[EvalRun], ref: str | None = None, common: bool = False, allow: Sequence[str] = ()
 ) -> dict[str, Any]:
     """Compare every run with the reference run.
 
@@ -154,6 +138,7 @@ def compare_runs(
         runs: at least two runs.
         ref: the reference's name (default: the first run).
         common: compare on the shared pairs when the pair sets differ.
+        allow: protocol fields (dotted prefixes, e.g. ``operating_point``) that may differ.
 
     Returns:
         ``{"reference": name, "thresholds": [...], "rows": [...]}``; one row per run and subset
@@ -181,7 +166,7 @@ def compare_runs(
         reference = matching[0]
     for run in runs:
         if run is not reference:
-            _check_comparable(reference, run, common)
+            _check_comparable(reference, run, common, allow)
     keys = {row_key(p) for p in reference.pairs}
     for run in runs:
         keys &= {row_key(p) for p in run.pairs}
@@ -220,7 +205,12 @@ def compare_runs(
                 row["objects_better"], row["objects_worse"] = c["better"], c["worse"]
                 row["objects"] = c["clusters"]
             rows.append(row)
-    return {"reference": reference.name, "thresholds": list(THRESHOLDS), "rows": rows}
+    return {
+        "reference": reference.name,
+        "thresholds": list(THRESHOLDS),
+        "rows": rows,
+        "allowed": list(allow),
+    }
 
 
 def _num(v: float | None, sign: bool = False) -> str:
@@ -236,7 +226,12 @@ def compare_markdown(result: dict[str, Any]) -> str:
         f"Reference: **{result['reference']}**. Accuracy = % of pairs with rotation error below "
         f"{ths} deg; gains are paired (same pairs), in points, with the pair standard error; "
         "the mean over the thresholds also gives the object-clustered SE and the objects that "
-        "got better / worse.",
+        "got better / worse."
+        + (
+            f" Protocol fields allowed to differ: {', '.join(result['allowed'])}."
+            if result.get("allowed")
+            else ""
+        ),
         "",
         f"| run | subset | pairs | acc@{ths} | gain @{ths} (SE) | mean gain (pair SE, object SE)"
         " | objects +/- | failures | precision |",

@@ -29,6 +29,7 @@ from adapt.data import FrozenFeatures, MatchingPairs, collate, render_sets, reso
 from adapt.evaluation.evaluate import EvalResult, evaluate_pairs, matcher_fn
 from adapt.evaluation.pose import PoseEstimator
 from adapt.models import MATCHERS, get_matcher
+from adapt.protocol import Protocol, make_protocol, scored_pairs_spec
 from adapt.recipe import recipe_schema
 from adapt.training import Trainer
 from synth.config import ConfigError, merge
@@ -37,6 +38,9 @@ from synth.meshes import MeshError, MeshRecord, load_mesh, scan_meshes
 from synth.pipeline import DEFAULT_RENDER_CONF
 
 log = logging.getLogger("adapt.finetune")
+
+#: Render seed offset of validation pairs (training 0, test ``eval.seed_offset`` 2000).
+VAL_SEED_OFFSET = 1000
 
 DATA_DEFAULTS: dict[str, Any] = {
     "instances": 10,  # training instances (objects) drawn from --meshes
@@ -258,7 +262,7 @@ class FinetuneJob:
             # Other seeds than training, so validation never sees a training view.
             val_sets = render_sets(
                 self.meshes, self.val_objs, conf["render"], data["val_pairs"], cache,
-                self.progress, seed_offset=1000,
+                self.progress, seed_offset=VAL_SEED_OFFSET,
             )  # fmt: skip
         labeler = KeypointLabeler(conf["labels"])
         self.train_pairs = MatchingPairs(
@@ -283,7 +287,21 @@ class FinetuneJob:
             },
             "pairs": {"train": len(self.train_pairs or []), "val": len(self.val_pairs or [])},
             "skipped_meshes": self.skipped,
+            "protocol": self.validation_protocol().to_json(),
         }
+
+    def validation_protocol(self) -> Protocol:
+        """The protocol (:mod:`adapt.protocol`) of the validation that picks ``best``."""
+        conf = self.conf
+        pose = conf["eval"]["pose"]
+        val_set = scored_pairs_spec(
+            conf["render"], list(conf["data"]["val_pairs"]), dict(conf["data"]["val_pairs"]),
+            VAL_SEED_OFFSET,
+        )  # fmt: skip
+        return make_protocol(
+            self.features.conf, self.name, self.model.conf, pose,
+            PoseEstimator(pose).backend_name, conf["labels"], val_set,
+        )  # fmt: skip
 
     def fit(self) -> dict[str, Any]:
         if self.train_pairs is None:

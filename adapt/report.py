@@ -29,6 +29,7 @@ import numpy as np
 from adapt.evaluation.evaluate import THRESHOLDS
 from adapt.evaluation.metrics import paired_difference, pairs_needed, resolvable_difference
 from adapt.evaluation.run import dump_json, restore_pairs, row_key, subset_order, summarise
+from adapt.protocol import recorded_protocol, require_same_protocol
 
 #: OmniGlue (Jiang et al., "OmniGlue: Generalizable Feature Matching with Foundation Model
 #: Guidance", CVPR 2024, arXiv:2405.12979), Table 4: pose accuracy (%, rotation error below
@@ -141,10 +142,31 @@ def paired_gain(
     }
 
 
+def check_protocols(results: dict[str, Any]) -> None:
+    """Refuse a table whose rows were scored differently (:mod:`adapt.protocol`).
+
+    Every model must share the test set, pose estimator and labels; the zero-shot and
+    fine-tuned models of one matcher must share the whole protocol (features and operating
+    point too), since their difference is the table's gain. Across matchers the features and
+    operating point may differ (each matcher at its own threshold).
+
+    Raises:
+        ProtocolMismatch: naming the models and the fields that differ.
+    """
+    models = results["models"]
+    protocols = {m["key"]: recorded_protocol(results, m) for m in models}
+    require_same_protocol(protocols, allow=("operating_point", "features"))
+    for matcher in dict.fromkeys(m["matcher"] for m in models if m["kind"] != "baseline"):
+        own = {m["key"]: protocols[m["key"]] for m in models if m["matcher"] == matcher}
+        require_same_protocol(own)
+
+
 def compute_gains(results: dict[str, Any]) -> list[dict[str, Any]]:
     """Gain of every fine-tuned model over its zero-shot row, per subset (and ``all``) and
     threshold: paired difference of per-pair 0/1 success (points), its standard error, and the
-    relative gain (% of the zero-shot accuracy; ``None`` when that is 0)."""
+    relative gain (% of the zero-shot accuracy; ``None`` when that is 0). The rows must share
+    their protocol (:func:`check_protocols`)."""
+    check_protocols(results)
     out = []
     for m in results["models"]:
         if m["kind"] != "fine-tuned":

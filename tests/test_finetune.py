@@ -62,6 +62,11 @@ def test_checkpoint_folder_and_card(finished):
     assert not set(card["instances"]["train"]) & set(card["instances"]["val"])
     assert card["steps"] == 4 and "acc@10" in json.dumps(card)
     assert summary["steps"] == 4
+    # the validation that chose `best` is scored under a recorded protocol
+    protocol = card["protocol"]
+    assert protocol["operating_point"]["match_threshold"] == job.model.conf["filter_threshold"]
+    assert protocol["test_set"]["seed_offset"] == 1000
+    assert protocol["pose"]["backend"].startswith("opencv")
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert any("val/acc@5" in r for r in rows)
 

@@ -93,7 +93,9 @@ class PoseEstimator:
     """Relative pose ``(R, t)`` of two calibrated views from 2D-2D matches.
 
     Config (``default_conf``, merged with ``synth.config.merge``):
-        backend: ``"auto"`` (poselib if importable, else opencv), ``"opencv"`` or ``"poselib"``.
+        backend: ``"opencv"`` (default), ``"poselib"`` or ``"auto"`` (poselib if importable,
+            else opencv). The default is explicit so that a number does not depend on what
+            happens to be installed; the backend that ran is part of the evaluation protocol.
         ransac_th_px: inlier threshold on the epipolar (Sampson) error, in pixels.
         confidence: RANSAC success probability.
         max_iters: maximum RANSAC iterations.
@@ -108,7 +110,7 @@ class PoseEstimator:
     """
 
     default_conf: dict[str, Any] = {
-        "backend": "auto",
+        "backend": "opencv",
         "ransac_th_px": 1.0,
         "confidence": 0.99999,
         "max_iters": 10000,

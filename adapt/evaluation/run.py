@@ -37,6 +37,7 @@ import numpy as np
 
 from adapt.evaluation.evaluate import THRESHOLDS, EvalResult, MatchFn, evaluate_pairs
 from adapt.evaluation.pose import PoseEstimator
+from adapt.protocol import Protocol, make_protocol, scored_pairs_spec
 from synth.config import ConfigError, deep_update, load_recipe, merge, parse_overrides
 
 log = logging.getLogger("adapt.eval")
@@ -200,6 +201,8 @@ class EvalModel:
         match: the matching function (:data:`adapt.evaluation.evaluate.MatchFn`).
         card: the checkpoint card (None for baselines and bundled base weights).
         identity: everything that decides the matches (weights hash, features, matcher conf).
+        matcher_conf: the matcher's resolved conf (threshold applied), or ``{"mnn_ratio": r}``
+            for the baselines: the operating point of :func:`model_protocol`.
     """
 
     name: str
@@ -209,6 +212,7 @@ class EvalModel:
     match: MatchFn
     card: dict[str, Any] | None = None
     identity: dict[str, Any] = field(default_factory=dict)
+    matcher_conf: dict[str, Any] = field(default_factory=dict)
 
     def describe(self) -> dict[str, Any]:
         return {
@@ -268,7 +272,9 @@ def _baseline_model(spec: str, conf: dict[str, Any], bank: FeatureBank) -> EvalM
     features = bank.get({"extractor": ex, "guidance": {"name": "none"}})
     ratio = conf["eval"]["mnn_ratio"]
     ident = {"features": features.identity(), "mnn_ratio": ratio}
-    return EvalModel(spec, "baseline", "mnn", features, mnn_fn(ratio), None, ident)
+    return EvalModel(
+        spec, "baseline", "mnn", features, mnn_fn(ratio), None, ident, {"mnn_ratio": ratio}
+    )
 
 
 def _check_lightglue_features(model: Any, features: Any, where: str) -> None:
@@ -310,8 +316,9 @@ def _checkpoint_model(
         "filter_threshold": model.conf["filter_threshold"],
     }
     return EvalModel(
-        name, kind, card["matcher"]["name"], features, matcher_fn(model, device), card, ident
-    )
+        name, kind, card["matcher"]["name"], features, matcher_fn(model, device), card, ident,
+        dict(model.conf),
+    )  # fmt: skip
 
 
 def _apply_match_threshold(model: Any, conf: dict[str, Any], matcher: str) -> None:
@@ -345,7 +352,9 @@ def _base_model(name: str, conf: dict[str, Any], bank: FeatureBank) -> EvalModel
     model = model.to(device).eval()
     ident = {"base": entry, "matcher": {"name": name, "conf": model.conf}}
     ident["features"] = features.identity()
-    return EvalModel(name, "base", name, features, matcher_fn(model, device), None, ident)
+    return EvalModel(
+        name, "base", name, features, matcher_fn(model, device), None, ident, dict(model.conf)
+    )
 
 
 def load_eval_model(spec: str, conf: dict[str, Any], bank: FeatureBank | None = None) -> EvalModel:
@@ -365,6 +374,20 @@ def load_eval_model(spec: str, conf: dict[str, Any], bank: FeatureBank | None = 
             f"{', '.join(BASELINE_MATCHERS + tuple(MATCHERS))}"
         )
     return _checkpoint_model(path, conf, bank, "checkpoint", spec)
+
+
+def model_protocol(model: EvalModel, conf: dict[str, Any]) -> Protocol:
+    """The :class:`adapt.protocol.Protocol` under which ``conf`` evaluates ``model``."""
+    ev = conf["eval"]
+    test = scored_pairs_spec(
+        conf["render"], parse_baselines(ev["baselines"]), int(ev["pairs_per_object"]),
+        int(ev["seed_offset"]),
+    )  # fmt: skip
+    backend = PoseEstimator(ev["pose"]).backend_name
+    return make_protocol(
+        model.features.conf, model.matcher, model.matcher_conf, ev["pose"], backend,
+        conf["labels"], test,
+    )  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- objects
@@ -554,9 +577,12 @@ def run_eval(
     objects, held = held_out_objects(records, conf["eval"]["test_ids"], model.card)
     datasets = render_test_sets(meshes, objects, conf, progress)
     result, _ = evaluate_model(model, datasets, conf, progress)
+    protocol = model_protocol(model, conf)
     results = {
         "format": RESULTS_FORMAT,
         "version": RESULTS_VERSION,
+        "protocol": protocol.to_json(),
+        "protocol_hash": protocol.hash(),
         "model": model.describe(),
         "meshes": str(meshes),
         "test_objects": [r.mesh_id for r in objects],
@@ -620,6 +646,8 @@ def format_eval_table(results: dict[str, Any]) -> str:
     head = [
         f"model: {m['name']} ({m['kind']}, matcher {m['matcher']}, guidance {m['guidance']})",
         f"pose estimator: {results['estimator']}",
+        f"protocol: {results.get('protocol_hash', '-')} (operating point "
+        f"{json.dumps((results.get('protocol') or {}).get('operating_point'))})",
         f"background: {results['background']['kind']}",
         f"test objects: {len(results['test_objects'])} ({results['held_out']['how']})",
         "acc = % of pairs with rotation error < threshold (deg); auc on max(rot, transl. dir.); "
