@@ -29,7 +29,7 @@ import datetime
 import json
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -66,6 +66,14 @@ SWEEP_DEFAULTS: dict[str, Any] = {
     "baselines": [],  # reference rows on the same test pairs: sift+mnn, aliked+mnn
     "test_ids": None,  # explicit test objects (else a seeded test_fraction of the objects)
     "test_fraction": 0.3,
+    # The paper's split: train (and validate, tune) on objects of this category, test on every
+    # object of the other categories. None: one pool of all categories (data.category filters
+    # the whole folder first).
+    "train_category": None,
+    # Tuning objects, for recipe choices (bench/recipe_ablations.py), disjoint from the test,
+    # validation and training objects by construction: this many from the end of the pool
+    # order; None = every pool object that the largest fine-tune does not use.
+    "tune_instances": None,
     "seed": 0,  # split and picture selection
     "viz_pairs": 2,  # test pairs per subset drawn in matches_*.png
     # Every matcher on the recipe's number of keypoints (features.extractor.max_keypoints),
@@ -95,12 +103,15 @@ class SweepError(RuntimeError):
 # ----------------------------------------------------------------------------- split
 @dataclass
 class Split:
-    """Test objects, validation objects and the ordered training pool (nested prefixes)."""
+    """The objects' roles, disjoint by construction: test objects, validation objects (the
+    checkpoint and the operating point), tuning objects (recipe choices) and the ordered
+    training pool (nested prefixes)."""
 
     test: list[str]
     val: list[str]
     train_pool: list[str]
     how: str
+    tune: list[str] = field(default_factory=list)
 
     def train_ids(self, n: int) -> list[str]:
         return self.train_pool[:n]
@@ -110,17 +121,60 @@ class Split:
             "how": self.how,
             "test": self.test,
             "val": self.val,
+            "tune": self.tune,
             "train_pool": self.train_pool,
             "train": {str(n): self.train_ids(n) for n in instances},
         }
 
+    def check_disjoint(self) -> None:
+        roles = {"test": self.test, "val": self.val, "tune": self.tune, "pool": self.train_pool}
+        seen: dict[str, str] = {}
+        for role, ids in roles.items():
+            for i in ids:
+                if i in seen:
+                    raise SweepError(f"object {i} is both a {seen[i]} and a {role} object")
+                seen[i] = role
 
-def split_objects(mesh_ids: list[str], conf: dict[str, Any]) -> Split:
-    """The fixed split of a sweep (see the module docstring); deterministic by ``sweep.seed``."""
+
+def split_objects(
+    mesh_ids: list[str],
+    conf: dict[str, Any],
+    categories: dict[str, str] | None = None,
+    max_instances: int | None = None,
+) -> Split:
+    """The fixed split of a sweep (see the module docstring); deterministic by ``sweep.seed``.
+
+    Args:
+        mesh_ids: the loadable objects.
+        categories: mesh id -> category (needed by ``sweep.train_category``).
+        max_instances: the largest fine-tune, which the training pool must cover; the
+            tuning objects are taken from what it leaves (``sweep.tune_instances``; None:
+            unknown, no tuning objects unless ``sweep.tune_instances`` asks for them).
+    """
     sw, data = conf["sweep"], conf["data"]
     ids = sorted(mesh_ids)
     rng = np.random.default_rng(int(sw["seed"]))
-    if sw["test_ids"] is not None:
+    if sw["train_category"] is not None:
+        cat = sw["train_category"]
+        if sw["test_ids"] is not None:
+            raise SweepError("sweep.train_category and sweep.test_ids exclude each other")
+        cats = categories or {}
+        inside = [i for i in ids if cats.get(i) == cat]
+        if not inside:
+            found = ", ".join(sorted(set(cats.values()))[:12]) or "none"
+            raise SweepError(
+                f"sweep.train_category {cat!r}: no loadable object of that category "
+                f"(categories: {found})"
+            )
+        test = [i for i in ids if cats.get(i) != cat]
+        if not test:
+            raise SweepError(
+                f"sweep.train_category {cat!r}: every object is of that category, so no other "
+                "category is left to test on"
+            )
+        rest = [inside[j] for j in rng.permutation(len(inside))]
+        how = f"train on category {cat!r} ({len(inside)} objects), test on the other categories"
+    elif sw["test_ids"] is not None:
         test = list(sw["test_ids"])
         missing = [i for i in test if i not in set(ids)]
         if missing:
@@ -149,7 +203,19 @@ def split_objects(mesh_ids: list[str], conf: dict[str, Any]) -> Split:
         n_val = min(n_val, max(0, len(rest) - 1))
         val = rest[len(rest) - n_val :] if n_val else []
         pool = rest[: len(rest) - n_val]
-    return Split(test=test, val=val, train_pool=pool, how=how)
+    spare = max(0, len(pool) - (max_instances or 0))
+    default = spare if max_instances is not None else 0
+    n_tune = default if sw["tune_instances"] is None else int(sw["tune_instances"])
+    if not 0 <= n_tune <= spare:
+        raise SweepError(
+            f"sweep.tune_instances={n_tune}: the pool has {len(pool)} objects and the largest "
+            f"fine-tune needs {max_instances or 0}; use at most {spare}"
+        )
+    tune = pool[len(pool) - n_tune :] if n_tune else []
+    pool = pool[: len(pool) - n_tune]
+    split = Split(test=test, val=val, train_pool=pool, how=how, tune=tune)
+    split.check_disjoint()
+    return split
 
 
 def sweep_matchers(conf: dict[str, Any]) -> list[str]:
@@ -208,7 +274,7 @@ def finetune_conf(conf: dict[str, Any], matcher: str, n: int, split: Split) -> d
             "instances": n,
             "train_ids": split.train_ids(n),
             "val_ids": list(split.val),
-            "exclude_ids": list(split.test),
+            "exclude_ids": list(split.test) + list(split.tune),
             "category": None,
         }
     )
@@ -394,11 +460,18 @@ def run_sweep(
         raise SweepError(f"cannot write to --out {out}: {e}") from e
 
     records = scan_loadable(meshes, conf)
-    if conf["data"]["category"] is not None:
+    train_cat, data_cat = conf["sweep"]["train_category"], conf["data"]["category"]
+    if train_cat is not None and data_cat not in (None, train_cat):
+        raise SweepError(
+            f"data.category {data_cat!r} and sweep.train_category {train_cat!r} disagree; "
+            "the sweep trains on sweep.train_category and tests on the other categories"
+        )
+    if data_cat is not None and train_cat is None:
         records = [r for r in records if r.category == conf["data"]["category"]]
         if not records:
             raise SweepError(f"no loadable meshes of category {conf['data']['category']!r}")
-    split = split_objects([r.mesh_id for r in records], conf)
+    categories = {r.mesh_id: r.category for r in records}
+    split = split_objects([r.mesh_id for r in records], conf, categories, instances[-1])
     if instances[-1] > len(split.train_pool):
         raise SweepError(
             f"sweep.instances goes up to {instances[-1]} but the training pool has only "
@@ -414,7 +487,8 @@ def run_sweep(
     test_objs = [by_id[i] for i in split.test]
     print(
         f"sweep: {len(split.test)} test objects, {len(split.train_pool)} training pool, "
-        f"{len(split.val)} validation; matchers {', '.join(matchers)}; instances {instances}"
+        f"{len(split.val)} validation, {len(split.tune)} tuning; matchers "
+        f"{', '.join(matchers)}; instances {instances}"
     )
     datasets = render_test_sets(meshes, test_objs, conf, progress)
     test_records = [r for d in datasets for r in d.records]

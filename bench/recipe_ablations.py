@@ -60,7 +60,12 @@ def main() -> int:
     ap.add_argument("--out", default="runs/ablations")
     ap.add_argument("--recipe", default="quick")
     ap.add_argument("--instances", type=int, default=10)
-    ap.add_argument("--tuning-from", type=int, default=30, help="tuning objects: pool[N:]")
+    ap.add_argument(
+        "--tuning-from",
+        type=int,
+        default=30,
+        help="for a split without recorded tuning objects (older sweeps): pool[N:]",
+    )
     ap.add_argument("--pairs-per-object", type=int, default=10, help="tuning pairs per baseline")
     ap.add_argument("--only", default=None, help="comma-separated setting names")
     ap.add_argument("overrides", nargs="*", help="key=value for every run (e.g. cache dirs)")
@@ -68,7 +73,11 @@ def main() -> int:
 
     split = json.loads(Path(args.split).read_text())["split"]
     pool = split["train_pool"]
-    train, val, tuning = pool[: args.instances], split["val"], pool[args.tuning_from :]
+    # Newer sweeps record their tuning objects, disjoint from every other role by construction.
+    tuning = split["tune"] if split.get("tune") else pool[args.tuning_from :]
+    train, val = pool[: args.instances], split["val"]
+    if set(tuning) & set(train + val + split["test"]):
+        raise SystemExit("the tuning objects overlap training, validation or test objects")
     names = args.only.split(",") if args.only else list(SETTINGS)
     unknown = [n for n in names if n not in SETTINGS]
     if unknown:

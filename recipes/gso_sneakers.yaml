@@ -36,6 +36,11 @@ train:
   best_tolerance: 2.0         # 50 validation pairs: a later checkpoint within 2 points wins (quick.yaml)
   num_workers: 8
 
+sweep:
+  # The paper's split: fine-tune on sneakers, test on every object of the other categories
+  # (`adapt sweep --meshes GSO/ --recipe gso_sneakers`); the per-category table is categories.md.
+  train_category: Shoe
+
 eval:
   # The paper renders 50 test pairs per object. Sized for a 2-point resolution: the measured
   # paired SE of our YCB sweep (docs/results/ycb_sweep.md) needs ~1400 Easy and ~750 Hard

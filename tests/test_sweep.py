@@ -151,6 +151,42 @@ def test_split_is_nested_and_deterministic():
         split_objects(ids, build_eval_config(None, ["sweep.test_ids=[nope]"]))
 
 
+def test_split_records_disjoint_tuning_objects():
+    conf = build_eval_config(None, ["sweep.test_fraction=0.25", "data.val_instances=2"])
+    ids = [f"obj{i:02d}" for i in range(20)]
+    s = split_objects(ids, conf, max_instances=10)
+    assert len(s.tune) == 3 and len(s.train_pool) == 10
+    roles = [s.test, s.val, s.tune, s.train_pool]
+    assert sum(len(r) for r in roles) == 20 and len(set().union(*map(set, roles))) == 20
+    assert s.to_json([0, 10])["tune"] == s.tune
+    fixed = build_eval_config(None, ["sweep.test_fraction=0.25", "data.val_instances=2",
+                                     "sweep.tune_instances=2"])  # fmt: skip
+    assert len(split_objects(ids, fixed, max_instances=10).tune) == 2
+    with pytest.raises(SweepError, match="tune_instances=4.*at most 3"):
+        too_many = build_eval_config(None, ["sweep.test_fraction=0.25", "data.val_instances=2",
+                                            "sweep.tune_instances=4"])  # fmt: skip
+        split_objects(ids, too_many, max_instances=10)
+    # the fine-tunes never see a tuning object
+    from adapt.sweep import finetune_conf
+
+    ft = finetune_conf(conf, "lightglue", 10, s)
+    assert set(s.tune) <= set(ft["data"]["exclude_ids"])
+    assert not set(s.tune) & set(ft["data"]["train_ids"] + ft["data"]["val_ids"])
+
+
+def test_train_category_tests_on_every_other_category():
+    """The paper's split: train on sneakers, test on all other categories."""
+    ids = [f"obj{i:02d}" for i in range(12)]
+    cats = {i: ("Shoe" if k < 6 else ["Toy", "Bag", "Mug"][k % 3]) for k, i in enumerate(ids)}
+    conf = build_eval_config(None, ["sweep.train_category=Shoe", "data.val_instances=1"])
+    s = split_objects(ids, conf, cats, max_instances=3)
+    assert sorted(s.test) == [i for i in ids if cats[i] != "Shoe"]
+    assert {cats[i] for i in s.val + s.tune + s.train_pool} == {"Shoe"}
+    assert len(s.val) == 1 and len(s.train_pool) == 3 and len(s.tune) == 2
+    with pytest.raises(SweepError, match="no loadable object of that category"):
+        split_objects(ids, build_eval_config(None, ["sweep.train_category=Hat"]), cats)
+
+
 def test_too_many_instances_fail_before_work(swept, tmp_path, capsys):
     meshes, _, cache = swept
     args = sweep_args(meshes, tmp_path / "r", cache) + ["sweep.instances=[0,5]"]
