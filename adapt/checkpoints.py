@@ -14,7 +14,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from adapt.data import FrozenFeatures, resolve_device
+from adapt.data import FrozenFeatures
+from adapt.device import resolve_device
 from adapt.models import BaseMatcher, get_matcher
 from adapt.training.checkpoint import load_weights, read_card
 from adapt.weights import WeightsNotFound, sha256_file

@@ -20,6 +20,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from adapt.device import resolve_device
 from adapt.features import DinoV2, FeatureCache, extract_cached, get_extractor
 from adapt.weights import sha256_file
 from synth.cameras import parse_baseline
@@ -30,12 +31,6 @@ from synth.meshes import MeshRecord
 from synth.pipeline import DEFAULT_RENDER_CONF, render_identity, run_render
 
 log = logging.getLogger("adapt.data")
-
-
-def resolve_device(name: str = "auto") -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 class FrozenFeatures:

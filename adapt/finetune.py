@@ -25,7 +25,8 @@ from adapt.checkpoints import (
     default_base,
     load_base,
 )
-from adapt.data import FrozenFeatures, MatchingPairs, collate, render_sets, resolve_device
+from adapt.data import FrozenFeatures, MatchingPairs, collate, render_sets
+from adapt.device import resolve_device
 from adapt.evaluation.evaluate import EvalResult, evaluate_pairs, matcher_fn
 from adapt.evaluation.pose import PoseEstimator
 from adapt.models import MATCHERS, get_matcher

@@ -17,7 +17,8 @@ Each pair is a pure function of ``(seed, split, index)``: item ``index`` of a sp
 The ground-truth homography ``H_0to1`` maps view-0 pixels to view-1 pixels (pixel centres at
 integer coordinates, docs/architecture.md). Images are sampled with an exact float64 bilinear
 interpolation of the resized source (no fixed-point warp), so ``H_0to1`` describes the pixels
-to far below a pixel. Labels follow :mod:`synth.labels_2d` (the 3 / 5 px rules of synth.gt).
+to far below a pixel. Labels follow :func:`synth.gt.label_from_warps` (the 3 / 5 px rules of
+synth.gt).
 
 Image sources: a folder (every png/jpg/jpeg/bmp/tif/tiff/webp below it, sorted by relative
 path), or ``skimage`` for the photos bundled with scikit-image (offline, the same for every
@@ -38,8 +39,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from synth.config import ConfigError, merge
-from synth.gt import MatchLabels, check_label_thresholds
-from synth.labels_2d import in_frame_status, label_from_warps
+from synth.gt import MatchLabels, check_label_thresholds, in_frame_status, label_from_warps
 from synth.photos import DEBIAN_PHOTO_PACKAGES, DEBIAN_ROOT, PhotoCorpusError, debian_photos
 
 #: Corner perturbation (pixels at ``reference_width`` 640) of the paper's synthetic datasets.
@@ -422,7 +422,7 @@ def pair_rng(seed: int, split: str, index: int) -> np.random.Generator:
 
 # ----------------------------------------------------------------------------- labels
 class HomographyLabeler:
-    """Labels keypoints of a homography pair with the rules of :mod:`synth.labels_2d`.
+    """Labels keypoints of a homography pair with the rules of :func:`synth.gt.label_from_warps`.
 
     A keypoint is VISIBLE in the other view when its warp lands inside it (else OUT_OF_FRAME,
     hence unmatched); positives are mutual nearest neighbours within ``pos_th`` of the symmetric

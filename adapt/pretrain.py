@@ -37,7 +37,8 @@ from adapt.checkpoints import (
     checkpoint_weights,
     load_base,
 )
-from adapt.data import FrozenFeatures, MatchingPairs, collate, render_sets, resolve_device
+from adapt.data import FrozenFeatures, MatchingPairs, collate, render_sets
+from adapt.device import resolve_device
 from adapt.evaluation.metrics import match_precision_recall
 from adapt.homography import (
     HOMOGRAPHY_DEFAULTS,

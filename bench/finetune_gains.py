@@ -20,7 +20,8 @@ import numpy as np
 
 from adapt.checkpoints import build_matcher, checkpoint_card, checkpoint_weights
 from adapt.cli import configure_cpu_runtime
-from adapt.data import FrozenFeatures, MatchingPairs, render_sets, resolve_device
+from adapt.data import FrozenFeatures, MatchingPairs, render_sets
+from adapt.device import resolve_device
 from adapt.evaluation.evaluate import evaluate_pairs, matcher_fn
 from adapt.evaluation.metrics import paired_difference, resolvable_difference
 from adapt.evaluation.pose import PoseEstimator

@@ -40,10 +40,12 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # synthetic_pairs
+
+from synthetic_pairs import homography_pair  # noqa: E402
 
 from adapt.models import get_matcher  # noqa: E402
 from adapt.models.attention import AttentionalPropagation, topk_selection  # noqa: E402
-from adapt.models.synthetic import homography_pair  # noqa: E402
 
 Job = Callable[[], None]
 

@@ -302,6 +302,23 @@ def _nearest_has_surface(depth: np.ndarray, points: np.ndarray) -> np.ndarray:
     return out
 
 
+def in_frame_status(points: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(N,) int8 VISIBLE where ``points`` lie in a ``width x height`` image, else OUT_OF_FRAME.
+
+    The frame is ``[-0.5, width - 0.5) x [-0.5, height - 0.5)`` (pixel centres at integers), as
+    in :func:`synth.gt.warp_points`; nan points are out of frame.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    with np.errstate(invalid="ignore"):
+        inside = (
+            (p[:, 0] >= -0.5)
+            & (p[:, 0] < width - 0.5)
+            & (p[:, 1] >= -0.5)
+            & (p[:, 1] < height - 0.5)
+        )
+    return np.where(inside, VISIBLE, OUT_OF_FRAME).astype(np.int8)
+
+
 def label_from_warps(
     kpts0: np.ndarray,
     kpts1: np.ndarray,

@@ -10,12 +10,12 @@ import kornia.feature
 import numpy as np
 import pytest
 import torch
+from synthetic_pairs import collate, homography_pair
 
 from adapt.models import MATCHERS, get_matcher
 from adapt.models import attention as attn
 from adapt.models.base import NEG, SIZE_PRESETS
 from adapt.models.lightglue import load_lightglue_weights, map_lightglue_state_dict
-from adapt.models.synthetic import collate, homography_pair
 from adapt.weights import bundled_weight
 from synth.config import ConfigError
 

@@ -26,8 +26,14 @@ from adapt.homography import (
 )
 from adapt.training import load_checkpoint
 from synth.config import merge
-from synth.gt import IGNORED, UNMATCHED, KeypointLabeler, _nearest_has_surface, warp_points
-from synth.labels_2d import label_from_warps
+from synth.gt import (
+    IGNORED,
+    UNMATCHED,
+    KeypointLabeler,
+    _nearest_has_surface,
+    label_from_warps,
+    warp_points,
+)
 
 TINY = [
     "data.val_images=1",

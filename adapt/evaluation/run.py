@@ -291,7 +291,7 @@ def _checkpoint_model(
     path: Path, conf: dict[str, Any], bank: FeatureBank, kind: str, name: str
 ) -> EvalModel:
     from adapt.checkpoints import build_matcher, checkpoint_card, checkpoint_weights
-    from adapt.data import resolve_device
+    from adapt.device import resolve_device
     from adapt.evaluation.evaluate import matcher_fn
     from adapt.training import load_weights
     from adapt.weights import sha256_file
@@ -334,7 +334,7 @@ def _apply_match_threshold(model: Any, conf: dict[str, Any], matcher: str) -> No
 
 def _base_model(name: str, conf: dict[str, Any], bank: FeatureBank) -> EvalModel:
     from adapt.checkpoints import default_base, load_base
-    from adapt.data import resolve_device
+    from adapt.device import resolve_device
     from adapt.evaluation.evaluate import matcher_fn
     from adapt.models import get_matcher
 

@@ -1,5 +1,6 @@
 """Attention for the glue matchers: dense masked attention, DINOv2 top-k guidance with gathered
-keys/values, and the message-passing block of OmniGlue/SuperGlue.
+keys/values, and the message-passing blocks that OmniGlue and SuperGlue share
+(:class:`AttentionalPropagation`, :class:`GNNBlock`).
 
 Shapes: descriptors are B x N x C; heads split C as ``C = H * Dh`` (head-major). A *selection*
 ``(idx, valid)`` says which keys each query may see: ``idx`` B x N x k indices into the keys,
@@ -238,3 +239,47 @@ class AttentionalPropagation(nn.Module):
         message = attend(self.q(qx), self.k(ks), self.v(source), self.heads, mask_source, sel, impl)
         message = self.merge(message)
         return x + self.mlp(torch.cat([x, message], -1))
+
+
+SelectionPair = tuple[Selection | Tensor | None, Selection | Tensor | None]
+
+
+class GNNBlock(nn.Module):
+    """Self-attention within each image, then cross-attention between them (own weights).
+
+    Both images are updated from the descriptors at the start of each step (SuperGlue's order).
+    """
+
+    def __init__(self, dim: int, heads: int) -> None:
+        super().__init__()
+        self.self_attn = AttentionalPropagation(dim, heads)
+        self.cross_attn = AttentionalPropagation(dim, heads)
+
+    def forward(
+        self,
+        d0: Tensor,
+        d1: Tensor,
+        mask0: Tensor,
+        mask1: Tensor,
+        pos_self: tuple[Tensor | None, Tensor | None],
+        pos_cross: tuple[Tensor | None, Tensor | None],
+        sel_self: SelectionPair,
+        sel_cross: SelectionPair,
+        impl: str,
+    ) -> tuple[Tensor, Tensor]:
+        """B x N x C, B x M x C descriptors -> updated descriptors.
+
+        ``pos_*`` are the positional features used in self/cross attention (or None);
+        ``sel_self`` the intra-image selections of images 0 and 1, ``sel_cross`` the
+        selections of image-1 keys for image-0 queries and vice versa (or None).
+        """
+        p0, p1 = pos_self
+        d0, d1 = (
+            self.self_attn(d0, d0, mask0, p0, p0, sel_self[0], impl),
+            self.self_attn(d1, d1, mask1, p1, p1, sel_self[1], impl),
+        )
+        p0, p1 = pos_cross
+        return (
+            self.cross_attn(d0, d1, mask1, p0, p1, sel_cross[0], impl),
+            self.cross_attn(d1, d0, mask0, p1, p0, sel_cross[1], impl),
+        )

@@ -36,8 +36,8 @@ from typing import Any
 from torch import Tensor, nn
 
 from adapt.models.attention import (
-    AttentionalPropagation,
-    Selection,
+    GNNBlock,
+    SelectionPair,
     prepare_selection,
     topk_selection,
 )
@@ -51,49 +51,6 @@ from adapt.models.base import (
 )
 from adapt.models.sinkhorn import SinkhornHead
 from synth.config import ConfigError
-
-SelectionPair = tuple[Selection | Tensor | None, Selection | Tensor | None]
-
-
-class GNNBlock(nn.Module):
-    """Self-attention within each image, then cross-attention between them (own weights).
-
-    Both images are updated from the descriptors at the start of each step (SuperGlue's order).
-    """
-
-    def __init__(self, dim: int, heads: int) -> None:
-        super().__init__()
-        self.self_attn = AttentionalPropagation(dim, heads)
-        self.cross_attn = AttentionalPropagation(dim, heads)
-
-    def forward(
-        self,
-        d0: Tensor,
-        d1: Tensor,
-        mask0: Tensor,
-        mask1: Tensor,
-        pos_self: tuple[Tensor | None, Tensor | None],
-        pos_cross: tuple[Tensor | None, Tensor | None],
-        sel_self: SelectionPair,
-        sel_cross: SelectionPair,
-        impl: str,
-    ) -> tuple[Tensor, Tensor]:
-        """B x N x C, B x M x C descriptors -> updated descriptors.
-
-        ``pos_*`` are the positional features used in self/cross attention (or None);
-        ``sel_self`` the intra-image selections of images 0 and 1, ``sel_cross`` the
-        selections of image-1 keys for image-0 queries and vice versa (or None).
-        """
-        p0, p1 = pos_self
-        d0, d1 = (
-            self.self_attn(d0, d0, mask0, p0, p0, sel_self[0], impl),
-            self.self_attn(d1, d1, mask1, p1, p1, sel_self[1], impl),
-        )
-        p0, p1 = pos_cross
-        return (
-            self.cross_attn(d0, d1, mask1, p0, p1, sel_cross[0], impl),
-            self.cross_attn(d1, d0, mask0, p1, p0, sel_cross[1], impl),
-        )
 
 
 class OmniGlue(BaseMatcher):

@@ -16,8 +16,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from adapt.models.attention import GNNBlock
 from adapt.models.base import MLP, BaseMatcher, match_outputs, normalize_keypoints, resolve_size
-from adapt.models.omniglue import GNNBlock
 from adapt.models.sinkhorn import SinkhornHead
 
 

@@ -46,6 +46,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset, Sampler, get_worker_info
 from tqdm import tqdm
 
+from adapt.device import resolve_device
 from synth.config import ConfigError, merge
 
 from . import checkpoint as ckpt
@@ -539,17 +540,9 @@ class Trainer:
                 raise ConfigError(f"{key} must be >= 0, got {c[key]}")
 
     def _resolve_device(self) -> torch.device:
-        d = self.conf["device"]
-        if d == "auto":
-            d = "cuda" if torch.cuda.is_available() else "cpu"
-        dev = torch.device(d)
-        if dev.type == "cuda":
-            if not torch.cuda.is_available():
-                raise ConfigError(f"device '{d}' requested but CUDA is not available")
-            if dev.index is None:
-                idx = self.env.local_rank if self.env.enabled else torch.cuda.current_device()
-                dev = torch.device("cuda", idx)
-        return dev
+        return resolve_device(
+            self.conf["device"], self.env.local_rank if self.env.enabled else None
+        )
 
     def _resolve_amp(self) -> torch.dtype | None:
         amp = self.conf["amp"]

@@ -1,4 +1,4 @@
-"""Synthetic matcher inputs with ground truth, for tests, benchmarks and smoke runs.
+"""Synthetic matcher inputs with ground truth, for the model tests and bench/matchers.py.
 
 :func:`homography_pair` draws keypoints in image 0, maps them through a random homography into
 image 1 (a fraction is "redetected" there with pixel noise, the rest of image 1 is clutter),
