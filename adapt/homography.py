@@ -1,7 +1,9 @@
 """Synthetic homography pairs over any folder of images (the SH100 / SH200 pretraining data).
 
-Each pair is a pure function of ``(seed, split, index)``: item ``index`` of a split uses image
-``index // pairs_per_image`` and draws, with its own ``numpy.random.Generator``:
+Each pair is a pure function of ``(seed, split, image name, k)``: item ``index`` of a split is
+pair ``k = index % pairs_per_image`` of image ``index // pairs_per_image`` (so more or fewer pairs
+per image, or another image list, keep the pairs that both have) and draws, with its own
+``numpy.random.Generator``:
 
 1. a scale: the source image is resized so that one output pixel is one resized pixel, the
    crop spanning a fraction ``scale`` of the largest extent that fits with the margin below;
@@ -27,6 +29,7 @@ user; see :data:`SKIMAGE_PHOTOS`).
 
 from __future__ import annotations
 
+import hashlib
 from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
@@ -415,9 +418,13 @@ def sample_pair(
     }
 
 
-def pair_rng(seed: int, split: str, index: int) -> np.random.Generator:
-    """The generator of pair ``index`` of ``split``: a pure function of its arguments."""
-    return np.random.default_rng([11, int(seed) & 0xFFFFFFFFFFFFFFFF, SPLIT_TAGS[split], index])
+def pair_rng(seed: int, split: str, name: str, k: int) -> np.random.Generator:
+    """The generator of pair ``k`` of image ``name`` in ``split``: a pure function of its
+    arguments (the name enters through its sha256, not Python's salted ``hash``)."""
+    digest = int.from_bytes(hashlib.sha256(name.encode()).digest()[:8], "little")
+    return np.random.default_rng(
+        [11, int(seed) & 0xFFFFFFFFFFFFFFFF, SPLIT_TAGS[split], digest, int(k)]
+    )
 
 
 # ----------------------------------------------------------------------------- labels
@@ -502,8 +509,9 @@ class HomographyPairs(Dataset):
         """The raw pair (images and homography) of item ``index``; see :func:`sample_pair`."""
         if not 0 <= index < len(self):
             raise IndexError(f"pair {index} out of range (0..{len(self) - 1})")
-        image = self.source.load(self.image_name(index))
-        return sample_pair(image, pair_rng(self.seed, self.split, index), self.conf)
+        name = self.image_name(index)
+        rng = pair_rng(self.seed, self.split, name, index % self.ppi)
+        return sample_pair(self.source.load(name), rng, self.conf)
 
     def precompute(self, progress: bool = True, desc: str = "features") -> None:
         """Run the frozen features on every pair once (cache hits are cheap)."""

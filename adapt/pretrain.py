@@ -81,6 +81,7 @@ DATA_DEFAULTS: dict[str, Any] = {
         # a folder written by `adapt scenes` (meshes/ and backgrounds/), --scenes DIR
         "root": None,
         "val_scenes": 8,  # held-out scenes for validation (the last ones by split_seed)
+        "train_scenes": None,  # at most this many training scenes (None: all the others)
         # rendered pairs per scene and baseline range (degrees): Easy..Hard, as MegaDepth's role
         "pairs": {"15,45": 4, "45,60": 2, "60,90": 4},
         "val_pairs": {"15,45": 2, "60,90": 2},
@@ -311,8 +312,11 @@ def scene_sets(
     if not 0 <= n_val < len(records):
         raise ConfigError(f"data.scenes.val_scenes must be in [0, {len(records) - 1}], got {n_val}")
     held = {records[i].mesh_id for i in order[len(records) - n_val :]}
+    train = [records[i] for i in order[: len(records) - n_val]]
+    if sconf["train_scenes"] is not None:
+        train = train[: int(sconf["train_scenes"])]
     objects = {
-        "train": [r for r in records if r.mesh_id not in held],
+        "train": sorted(train, key=lambda r: r.mesh_id),
         "val": [r for r in records if r.mesh_id in held],
     }
     objects["test"] = objects["val"]

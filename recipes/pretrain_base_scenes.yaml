@@ -10,7 +10,8 @@ data:
   source: scenes
   scenes:
     val_scenes: 8
-    pairs: {"15,45": 2, "45,60": 1, "60,90": 2}    # 232 training scenes -> 1160 pairs
+    train_scenes: 116                              # CPU-sized: half of the other 232 scenes
+    pairs: {"15,45": 2, "45,60": 0, "60,90": 2}    # -> 464 training pairs
     val_pairs: {"15,45": 2, "60,90": 2}            # 8 validation scenes -> 32 pairs
 
 train:

@@ -11,7 +11,7 @@ data:
   images: debian
   val_images: 3
   test_images: 3
-  pairs_per_image: 30        # 27 training photos -> 810 fixed pairs
+  pairs_per_image: 15        # 27 training photos -> 405 fixed pairs (CPU-sized)
   val_pairs_per_image: 8
   test_pairs_per_image: 30
   homography:
@@ -22,14 +22,15 @@ features:
 
 matcher:
   size: paper
+  mlp_activation: gelu       # LightGlue's: the copied feed-forward blocks compute what they did
 
 init:
   source: lightglue
 
 train:
-  steps: 600
+  steps: 400
   batch_size: 2
   lr: 1.0e-4                 # warm start: below the 3e-4 of training from scratch
-  lr_schedule: {type: exp, decay: 0.999, start: 300, warmup: 20}
+  lr_schedule: {type: exp, decay: 0.999, start: 200, warmup: 20}
   val_every: 100
   log_every: 20

@@ -16,7 +16,6 @@ from kornia.feature.lightglue import LightGlue as KorniaLightGlue
 from adapt.cli import main
 from adapt.homography import ImageSource
 from adapt.models import get_matcher
-from adapt.models.attention import dense_attention
 from adapt.models.warm_start import lightglue_state, split_wqkv, warm_start_from_lightglue
 from synth.meshes import load_mesh, scan_meshes
 from synth.photos import DEBIAN_PHOTO_PACKAGES, DEBIAN_PHOTOS, debian_photos
@@ -146,27 +145,45 @@ def test_split_wqkv_matches_kornia_head_layout():
 
 def test_warm_start_copies_lightglue_cross_attention():
     state = lightglue_state("aliked")
-    model = get_matcher("omniglue", {"size": "paper", "guidance": "none"})
+    model = get_matcher("omniglue", {"size": "paper", "guidance": "none", "mlp_activation": "gelu"})
     copied = warm_start_from_lightglue(model, state)
     assert "layers.8" in copied and "head.final_proj" in copied
     assert torch.equal(model.input_proj.weight, state["input_proj.weight"])
     assert model.pos_encoder[-1].weight.abs().sum() == 0  # positions start switched off
-    # the cross-attention message equals LightGlue's (before the MLP, whose GELU we replace)
+    # with LightGlue's activation, a cross-attention block computes exactly LightGlue's update
     net = KorniaLightGlue(features=None, input_dim=128)
     net.load_state_dict({**state, "confidence_thresholds": net.confidence_thresholds})
     torch.manual_seed(0)
     x0, x1 = torch.randn(1, 9, 256), torch.randn(1, 11, 256)
-    lg = net.transformers[3].cross_attn
-    qk0, qk1, v1 = lg.to_qk(x0), lg.to_qk(x1), lg.to_v(x1)
-    heads = lambda t: t.unflatten(-1, (4, -1)).transpose(1, 2)  # noqa: E731
-    ref = F.scaled_dot_product_attention(heads(qk0), heads(qk1), heads(v1))
-    ref = lg.to_out(ref.transpose(1, 2).flatten(-2))
+    ref0, ref1 = net.transformers[3].cross_attn(x0, x1)
     ca = model.layers[3].cross_attn
-    ours = ca.merge(dense_attention(ca.q(x0), ca.k(x1), ca.v(x1), 4, None))
-    assert torch.allclose(ours, ref, atol=1e-5)
+    ones0, ones1 = torch.ones(1, 9, dtype=torch.bool), torch.ones(1, 11, dtype=torch.bool)
+    assert torch.allclose(ca(x0, x1, ones1), ref0, atol=1e-4)
+    assert torch.allclose(ca(x1, x0, ones0), ref1, atol=1e-4)
 
 
 def test_warm_start_refuses_other_sizes():
     model = get_matcher("superglue", {"size": "cpu-small"})
     with pytest.raises(Exception, match="size: paper"):
         warm_start_from_lightglue(model, lightglue_state("aliked"))
+
+
+def test_homography_pairs_keep_their_identity_when_counts_change(photo_dir):
+    """A pair is (image, k): more pairs per image, or fewer images, keep the pairs both have
+    (before, item i of a split drew from the global index, so changing pairs_per_image moved
+    every pair and threw away the feature cache)."""
+    from adapt.homography import HOMOGRAPHY_DEFAULTS, HomographyPairs, check_homography_conf
+
+    src = ImageSource(photo_dir)
+    conf = check_homography_conf({**HOMOGRAPHY_DEFAULTS, "size": [64, 48]})
+
+    def pairs(names, per):
+        return HomographyPairs(src, names, per, conf, None, None, 0, "train")
+
+    two, three = pairs(src.names, 2), pairs(src.names, 3)
+    for i, name in enumerate(src.names):
+        for k in range(2):
+            a, b = two.pair(2 * i + k), three.pair(3 * i + k)
+            assert np.array_equal(a["H_0to1"], b["H_0to1"]), (name, k)
+    fewer = pairs(src.names[2:], 2)
+    assert np.array_equal(fewer.pair(0)["H_0to1"], two.pair(4)["H_0to1"])

@@ -202,16 +202,17 @@ class AttentionalPropagation(nn.Module):
     Args:
         dim: descriptor width C.
         heads: attention heads.
+        activation: of the update MLP, ``"relu"`` (SuperGlue) or ``"gelu"`` (LightGlue).
     """
 
-    def __init__(self, dim: int, heads: int) -> None:
+    def __init__(self, dim: int, heads: int, activation: str = "relu") -> None:
         super().__init__()
         self.heads = heads
         self.q = nn.Linear(dim, dim)
         self.k = nn.Linear(dim, dim)
         self.v = nn.Linear(dim, dim)
         self.merge = nn.Linear(dim, dim)
-        self.mlp = MLP([2 * dim, 2 * dim, dim])
+        self.mlp = MLP([2 * dim, 2 * dim, dim], activation)
 
     def forward(
         self,
@@ -250,10 +251,10 @@ class GNNBlock(nn.Module):
     Both images are updated from the descriptors at the start of each step (SuperGlue's order).
     """
 
-    def __init__(self, dim: int, heads: int) -> None:
+    def __init__(self, dim: int, heads: int, activation: str = "relu") -> None:
         super().__init__()
-        self.self_attn = AttentionalPropagation(dim, heads)
-        self.cross_attn = AttentionalPropagation(dim, heads)
+        self.self_attn = AttentionalPropagation(dim, heads, activation)
+        self.cross_attn = AttentionalPropagation(dim, heads, activation)
 
     def forward(
         self,

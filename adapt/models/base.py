@@ -79,22 +79,32 @@ def normalize_keypoints(kpts: Tensor, size: Tensor) -> Tensor:
     return (kpts - size[:, None] / 2) / (size.max(-1).values[:, None, None] / 2)
 
 
-class MLP(nn.Sequential):
-    """``Linear -> LayerNorm -> ReLU`` per hidden layer, then a final ``Linear``.
+#: Hidden-layer activations of :class:`MLP`.
+ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "gelu": nn.GELU}
 
-    SuperGlue's MLP, with LayerNorm instead of BatchNorm so that a keypoint's output depends
-    neither on the other keypoints of the batch nor on padding. The last bias starts at zero.
+
+class MLP(nn.Sequential):
+    """``Linear -> LayerNorm -> activation`` per hidden layer, then a final ``Linear``.
+
+    SuperGlue's MLP (ReLU), with LayerNorm instead of BatchNorm so that a keypoint's output
+    depends neither on the other keypoints of the batch nor on padding; with ``"gelu"`` it is
+    LightGlue's feed-forward block. The last bias starts at zero.
 
     Args:
         channels: widths ``[in, hidden..., out]``.
+        activation: ``"relu"`` or ``"gelu"``.
     """
 
-    def __init__(self, channels: Sequence[int]) -> None:
+    def __init__(self, channels: Sequence[int], activation: str = "relu") -> None:
+        if activation not in ACTIVATIONS:
+            raise ConfigError(
+                f"invalid activation {activation!r}. Valid values: {', '.join(ACTIVATIONS)}"
+            )
         layers: list[nn.Module] = []
         for i in range(1, len(channels)):
             layers.append(nn.Linear(channels[i - 1], channels[i]))
             if i < len(channels) - 1:
-                layers += [nn.LayerNorm(channels[i]), nn.ReLU()]
+                layers += [nn.LayerNorm(channels[i]), ACTIVATIONS[activation]()]
         super().__init__(*layers)
         nn.init.zeros_(self[-1].bias)
 

@@ -67,6 +67,8 @@ class OmniGlue(BaseMatcher):
         "guide_ratio": 0.5,  # kept fraction of the other image's keypoints
         "guide_intra": False,  # DINOv2 guidance on the intra-image graph too
         "guide_impl": "dense",  # "dense" (full attention + mask) | "gather" (pruned keys)
+        # update-MLP activation: relu (the paper) | gelu (LightGlue's, for a LightGlue warm start)
+        "mlp_activation": "relu",
         "sinkhorn_iters": 100,
         "filter_threshold": 0.2,
         "loss": {"nll_balancing": 0.5},
@@ -91,7 +93,9 @@ class OmniGlue(BaseMatcher):
             self.required_inputs += ["dino0", "dino1"]
         self.input_proj = nn.Linear(c["input_dim"], dim)
         self.pos_encoder = MLP([2, 32, 64, 128, 256, dim]) if c["pos_embed"] != "none" else None
-        self.layers = nn.ModuleList([GNNBlock(dim, heads) for _ in range(n_layers)])
+        self.layers = nn.ModuleList(
+            [GNNBlock(dim, heads, c["mlp_activation"]) for _ in range(n_layers)]
+        )
         self.head = SinkhornHead(dim, c["sinkhorn_iters"])
 
     def selections(self, data: dict[str, Tensor]) -> tuple[SelectionPair, SelectionPair]:

@@ -33,6 +33,8 @@ class SuperGlue(BaseMatcher):
         "n_layers": None,
         "heads": None,
         "input_dim": 128,
+        # update-MLP activation: relu (the paper) | gelu (LightGlue's, for a LightGlue warm start)
+        "mlp_activation": "relu",
         "sinkhorn_iters": 100,
         "filter_threshold": 0.2,
         "loss": {"nll_balancing": 0.5},
@@ -44,7 +46,9 @@ class SuperGlue(BaseMatcher):
         in_dim = self.conf["input_dim"]
         self.input_proj = nn.Identity() if in_dim == dim else nn.Linear(in_dim, dim)
         self.kenc = MLP([3, 32, 64, 128, 256, dim])
-        self.layers = nn.ModuleList([GNNBlock(dim, heads) for _ in range(n_layers)])
+        self.layers = nn.ModuleList(
+            [GNNBlock(dim, heads, self.conf["mlp_activation"]) for _ in range(n_layers)]
+        )
         self.head = SinkhornHead(dim, self.conf["sinkhorn_iters"])
 
     def _forward(self, data: dict[str, torch.Tensor]) -> dict[str, Any]:

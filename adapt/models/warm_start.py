@@ -8,8 +8,9 @@ block ``i``:
 
 * self-attention: ``Wqkv`` (kornia's per-head interleaved ``(H, Dh, 3)`` layout) split into
   ``q``, ``k``, ``v`` (this toolkit's head-major layout), ``out_proj`` -> ``merge``, ``ffn`` ->
-  ``mlp`` (both ``Linear(2C, 2C) -> LayerNorm -> act -> Linear(2C, C)``; LightGlue's GELU becomes
-  our ReLU, so the copy is a start, not an equivalent);
+  ``mlp`` (both ``Linear(2C, 2C) -> LayerNorm -> act -> Linear(2C, C)``; with
+  ``mlp_activation: gelu`` the activation is LightGlue's too, so a cross-attention block computes
+  exactly what LightGlue's does; with the paper's ReLU the copy is only a start);
 * cross-attention: the shared ``to_qk`` into both ``q`` and ``k``, ``to_v`` -> ``v``,
   ``to_out`` -> ``merge``, ``ffn`` -> ``mlp``;
 * ``input_proj``, and the last layer's ``final_proj`` into the Sinkhorn head's.
@@ -98,6 +99,9 @@ def warm_start_from_lightglue(model: nn.Module, state: dict[str, Tensor]) -> lis
 
     Returns:
         The names of the model's parameters that were copied (for the card).
+
+    Raises:
+        ConfigError: the model is not of LightGlue's shape.
     """
     layers = model.layers
     n_lg = 1 + max(int(k.split(".")[1]) for k in state if k.startswith("transformers."))
