@@ -107,15 +107,16 @@ def base_checkpoint(name: str, root: str | os.PathLike | None = None) -> Path:
     """Our own base checkpoint: ``<root>/checkpoints/base/<name>/best.safetensors``.
 
     Args:
-        name: e.g. ``"omniglue-base"``.
+        name: the matcher, ``"omniglue"`` or ``"superglue"`` (the folder that
+            :data:`adapt.checkpoints.BASE_DIR` and ``adapt finetune --base`` use).
         root: repository root; default :data:`REPO_ROOT`.
     """
     root = Path(root) if root is not None else REPO_ROOT
     p = root / "checkpoints" / "base" / name / "best.safetensors"
     if not p.is_file():
         raise WeightsNotFound(
-            f"base checkpoint {name} not found at {p}. Train it with a base recipe "
-            f"or copy a released best.safetensors there."
+            f"base checkpoint {name} not found at {p}. Pretrain it (docs/results/homography.md: "
+            f"adapt pretrain ... --export {p.parent}) or copy a released best.safetensors there."
         )
     return p
 
@@ -231,8 +232,8 @@ def _default_specs() -> list[WeightSpec]:
         WeightSpec("lightglue-disk", "matcher", _bundled("disk_lightglue.pth")),
     ]
     specs += [
-        WeightSpec(n, "base", lambda n=n: base_checkpoint(n))
-        for n in ("omniglue-base", "superglue-base")
+        WeightSpec(f"{n}-base", "base", lambda n=n: base_checkpoint(n))
+        for n in ("omniglue", "superglue")
     ]
     return specs
 

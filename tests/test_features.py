@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import pickle
 
 import cv2
@@ -403,8 +404,14 @@ def test_weights_table(tmp_path, monkeypatch):
     for name in ("superpoint", "dinov2-vits14", "dinov2-vitb14", "dinov2-vitl14", "dinov2-vitg14"):
         assert rows[name]["status"] == "missing"
     assert "dl.fbaipublicfiles.com/dinov2/dinov2_vitb14" in rows["dinov2-vitb14"]["reason"]
-    assert "best.safetensors" in rows["omniglue-base"]["reason"]
-    assert "superglue-base" in rows
+    # the shipped bases resolve where adapt finetune --base and the sweep read them (this row
+    # used to look in checkpoints/base/omniglue-base/ and report them missing)
+    from adapt.checkpoints import BASE_DIR
+
+    for name in ("omniglue", "superglue"):
+        row = rows[f"{name}-base"]
+        assert row["status"] == "ok", row
+        assert str(BASE_DIR / name / "best.safetensors") in json.dumps(row)
     text = format_weights_table(list(rows.values()))
     assert "aliked-n16" in text and "available" in text
 
