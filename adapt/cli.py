@@ -119,6 +119,11 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
         f"fine-tuned {what} in {summary['seconds'] / 60:.1f} min; best "
         f"{best.get('metric')} = {best.get('value')} at step {best.get('step')}"
     )
+    if best.get("step") == 0 and total > 0:
+        print(
+            "no checkpoint beat the base on validation: best.safetensors holds the base weights "
+            "(more or other training data, a lower train.lr or fewer steps may help)"
+        )
     print(f"checkpoint: {out}/best.safetensors (card: {out}/card.json)")
     return 0
 

@@ -89,6 +89,9 @@ BASE = {
     "num_workers": 0,
     "progress": False,
     "seed": 3,
+    # the tests below count validations and script their values; the step-0 validation has
+    # its own test (test_starting_weights_stay_best_unless_beaten)
+    "validate_at_start": False,
 }
 
 
@@ -474,6 +477,33 @@ def test_best_and_last_selection_and_card(tmp_path):
     scores = iter([3.0])
     with pytest.raises(TrainingError, match="not among the validation metrics"):
         make(tmp_path / "bad", validate=validate, steps=2, best_metric="auc").fit()
+
+
+def test_starting_weights_stay_best_unless_beaten(tmp_path):
+    """Do no harm: step 0 is validated first and stays `best` unless a checkpoint beats it
+    strictly, whatever best_tolerance says."""
+
+    def run(folder, values, **kw):
+        scores = iter(values)
+        snaps = {}
+
+        def validate(model):
+            snaps[len(snaps)] = {k: v.clone() for k, v in model.state_dict().items()}
+            return {"score": next(scores)}
+
+        t = make(folder, validate=validate, steps=2 * (len(values) - 1), val_every=2,
+                 best_metric="score", best_mode="max", validate_at_start=True, **kw)  # fmt: skip
+        start = {k: v.clone() for k, v in t.model.state_dict().items()}
+        return t.fit(), snaps, start
+
+    s, snaps, start = run(tmp_path / "harm", [50.0, 49.0, 48.5], best_tolerance=2.0)
+    assert s["best"]["step"] == 0 and s["best"]["source"] == "validate (start)"
+    assert_same(weights(tmp_path / "harm" / "best.safetensors"), start)
+    rows = [json.loads(x) for x in (tmp_path / "harm" / "metrics.jsonl").read_text().splitlines()]
+    assert rows[0]["step"] == 0 and rows[0]["val/score"] == 50.0
+    s, snaps, _ = run(tmp_path / "help", [50.0, 52.0, 51.0], best_tolerance=2.0)
+    assert s["best"]["step"] == 4  # beats the start; the tolerance then applies between steps
+    assert_same(weights(tmp_path / "help" / "best.safetensors"), snaps[2])
 
 
 def test_best_tolerance_keeps_the_later_checkpoint_within_noise(tmp_path):

@@ -440,6 +440,9 @@ class Trainer:
         "best_metric": "loss",
         "best_mode": "min",
         "best_tolerance": 0.0,  # a later value within this of the best so far replaces it
+        # validate the starting weights (step 0) first: they are `best` until a checkpoint beats
+        # them strictly (no tolerance), so a fine-tune that only hurts keeps its base
+        "validate_at_start": True,
         "train_params": "all",
         "l2sp": 0.0,
         "device": "auto",
@@ -821,6 +824,9 @@ class Trainer:
         # > 0: better than the best seen; a tolerance also accepts "no worse than top - tol"
         delta = math.inf if top is None else sign * (value - top)
         better = delta > 0 or (tol > 0 and delta >= -tol)
+        start = self.best.get("start_value")
+        if start is not None and not sign * (value - start) > 0:
+            better = False  # never prefer a checkpoint that does not beat the starting weights
         new_top = value if delta > 0 else top
         if better:
             self.best.update(value=float(value), step=self.step, source=source)
@@ -930,6 +936,8 @@ class Trainer:
                 ckpt.write_card(self.out_dir, self.card_dict())
             return self._summary(start)
 
+        if start == 0 and c["validate_at_start"] and self.validate is not None:
+            self._validate_start(metrics)
         self.model.train()
         pbar = tqdm(
             total=steps,
@@ -1031,6 +1039,29 @@ class Trainer:
             if self.tb is not None:
                 self.tb.close()
         return self._summary(start)
+
+    def _validate_start(self, metrics: MetricsLog | None) -> None:
+        """Validate the starting weights; they become ``best`` (step 0) and the value that a
+        later checkpoint must beat (``best.start_value``); a step-0 checkpoint holds them."""
+        tv = time.perf_counter()
+        val = self._run_validation()
+        self.t_val += time.perf_counter() - tv
+        if val is None:
+            return
+        key = self.conf["best_metric"]
+        if key not in val:
+            raise TrainingError(
+                f"best_metric '{key}' is not among the validation metrics "
+                f"({', '.join(val) or 'none'}); set best_metric to one of them"
+            )
+        self.last_val, self.last_val_step = val, 0
+        value = float(val[key])
+        if math.isfinite(value):
+            self.best.update(value=value, step=0, source="validate (start)", top=value)
+            self.best["start_value"] = value
+        self._checkpoint(math.isfinite(value))
+        if self.main and metrics is not None:
+            metrics.append({"step": 0, "time": 0.0, **{f"val/{k}": v for k, v in val.items()}})
 
     def _summary(self, start: int) -> dict:
         wall = self._session_elapsed()
