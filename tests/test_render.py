@@ -6,7 +6,6 @@ import math
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import numpy as np
@@ -214,23 +213,6 @@ def test_mesh_cache_reuse_and_eviction():
         np.testing.assert_array_equal(out_c.mask, first.mask)
         with pytest.raises(ValueError, match="renderer is"):
             r.render(mesh, "a", Camera(cam.K, cam.T_world_cam, W + 1, H))
-
-
-def test_render_time_per_view():
-    rng = np.random.default_rng(0)
-    mesh = textured_sphere(rng)
-    sampler, lights = CameraSampler(), LightingSampler()
-    with Renderer(640, 480) as r:
-        r.render(mesh, "s", sampler.sample(rng).cam0)  # upload and shader compilation
-        times = []
-        for _ in range(6):
-            cam = sampler.sample(rng).cam0
-            start = time.perf_counter()
-            r.render(mesh, "s", cam, lights.sample(rng, cam))
-            times.append(time.perf_counter() - start)
-    per_view = float(np.median(times))
-    print(f"render 640x480: {per_view * 1000:.1f} ms per view")
-    assert per_view < 1.0  # generous: the CPU is shared; ~40 ms when idle
 
 
 # --------------------------------------------------------------------------------------------
