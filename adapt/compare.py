@@ -5,7 +5,9 @@ Every source is an ``adapt eval`` output (its folder or its ``results.json``) or
 ``lightglue-n10``); ``NAME=PATH`` names a run. The first run is the reference unless ``--ref``
 names another. Each run is compared with the reference on the test pairs both hold:
 
-- accuracy @5/10/20 deg (rotation error, as ``adapt eval``) per subset (Easy, Hard, all);
+- accuracy @5/10/20 deg per subset (Easy, Hard, all) on the rotation error (``adapt eval``'s
+  ``acc@T``, the paper's metric; the gains are of this one) and on max(rotation,
+  translation-direction error) (``acc_max@T``);
 - the paired gain in points with its pair standard error (:func:`paired_difference`), and for
   the mean over the thresholds also the object-clustered SE and how many objects got better or
   worse (:func:`clustered_difference`): pairs of one object are not independent;
@@ -134,8 +136,9 @@ def _subset_rows(pairs: list[dict[str, Any]], subset: str, keys: set[str]) -> li
     return [p for p in pairs if subset in ("all", p["subset"]) and row_key(p) in keys]
 
 
-def _accuracy(rows: list[dict[str, Any]], th: float) -> float:
-    return 100.0 * float(np.mean([p["rot_err"] < th for p in rows])) if rows else math.nan
+def _accuracy(rows: list[dict[str, Any]], th: float, error: str = "rot_err") -> float:
+    """% of ``rows`` whose ``error`` (``rot_err`` or ``max_err``, deg) is below ``th`` deg."""
+    return 100.0 * float(np.mean([p[error] < th for p in rows])) if rows else math.nan
 
 
 def _failures_precision(rows: list[dict[str, Any]]) -> tuple[int, float]:
@@ -157,7 +160,8 @@ def compare_runs(
 
     Returns:
         ``{"reference": name, "thresholds": [...], "rows": [...]}``; one row per run and subset
-        (the subsets of the reference, then ``all``) with ``n``, ``acc`` (list over thresholds),
+        (the subsets of the reference, then ``all``) with ``n``, ``acc`` (list over thresholds,
+        rotation error) and ``acc_max`` (the same on max(rotation, translation-direction error)),
         ``gain`` / ``se`` (lists, points; ``None`` for the reference), ``mean_gain`` with
         ``mean_se`` (pair SE of the mean over thresholds), ``object_se``, ``objects_better``,
         ``objects_worse``, ``failures`` and ``precision`` (%).
@@ -198,6 +202,7 @@ def compare_runs(
                 "subset": subset,
                 "n": len(mine),
                 "acc": [_accuracy(mine, th) for th in THRESHOLDS],
+                "acc_max": [_accuracy(mine, th, "max_err") for th in THRESHOLDS],
                 "failures": failures,
                 "precision": precision,
             }
@@ -233,17 +238,19 @@ def compare_markdown(result: dict[str, Any]) -> str:
     """The comparison as a Markdown table (one row per run and subset)."""
     ths = "/".join(str(t) for t in result["thresholds"])
     lines = [
-        f"Reference: **{result['reference']}**. Accuracy = % of pairs with rotation error below "
-        f"{ths} deg; gains are paired (same pairs), in points, with the pair standard error; "
-        "the mean over the thresholds also gives the object-clustered SE and the objects that "
-        "got better / worse.",
+        f"Reference: **{result['reference']}**. rot acc = % of pairs with rotation error below "
+        f"{ths} deg (the paper's metric); max(R,t) acc = the same on max(rotation, "
+        "translation-direction error); gains (of rot acc) are paired (same pairs), in points, "
+        "with the pair standard error; the mean over the thresholds also gives the "
+        "object-clustered SE and the objects that got better / worse.",
         "",
-        f"| run | subset | pairs | acc@{ths} | gain @{ths} (SE) | mean gain (pair SE, object SE)"
-        " | objects +/- | failures | precision |",
-        "|---|---|---|---|---|---|---|---|---|",
+        f"| run | subset | pairs | rot acc@{ths} | max(R,t) acc@{ths} | rot gain @{ths} (SE) "
+        "| mean gain (pair SE, object SE) | objects +/- | failures | precision |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
         acc = " / ".join(_num(a) for a in r["acc"])
+        acc_max = " / ".join(_num(a) for a in r["acc_max"])
         if "gain" in r:
             gain = " / ".join(f"{_num(g, True)} ({_num(s)})" for g, s in zip(r["gain"], r["se"]))
             mean = f"{_num(r['mean_gain'], True)} ({_num(r['mean_se'])}, {_num(r['object_se'])})"
@@ -251,7 +258,7 @@ def compare_markdown(result: dict[str, Any]) -> str:
         else:
             gain, mean, objects = "reference", "", ""
         lines.append(
-            f"| {r['run']} | {r['subset']} | {r['n']} | {acc} | {gain} | {mean} | {objects} | "
-            f"{r['failures']} | {_num(r['precision'])} |"
+            f"| {r['run']} | {r['subset']} | {r['n']} | {acc} | {acc_max} | {gain} | {mean} | "
+            f"{objects} | {r['failures']} | {_num(r['precision'])} |"
         )
     return "\n".join(lines) + "\n"

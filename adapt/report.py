@@ -3,12 +3,16 @@
 ``adapt report DIR`` reads ``DIR/results.json`` (written by ``adapt sweep``) and writes:
 
 - ``table.md``: the paper's fine-tuning table (rows: model x #training instances; columns: Hard
-  and Easy pose accuracy @5/10/20 deg), each fine-tuned cell with its gain over the same
-  model's zero-shot row (points +- paired standard error, and relative gain), the paper's own
-  numbers beside ours (:data:`PAPER_FINETUNE`), what difference the test set resolves, and the
-  differences between our protocol and the paper's, generated from the configs;
-- ``categories.md``: the per-category breakdown;
-- ``results.csv``: one row per model x subset x category with every number and its config;
+  and Easy pose accuracy @5/10/20 deg on the rotation error, the paper's metric), each
+  fine-tuned cell with its gain over the same model's zero-shot row (points +- paired standard
+  error, and relative gain), the paper's own numbers beside ours (:data:`PAPER_FINETUNE`), the
+  same models' accuracy on max(rotation, translation-direction error), what difference the
+  test set resolves, and the differences between our protocol and the paper's, generated from
+  the configs;
+- ``categories.md``: the per-category breakdown (both accuracies);
+- ``results.csv``: one row per model x subset x category with every number and its config
+  (columns named by the summary keys: ``acc@T`` rotation, ``acc_max@T`` / ``auc@T`` max error,
+  see :meth:`adapt.evaluation.evaluate.EvalResult.summary`);
 - ``gains.png``: accuracy against #instances, per model and subset.
 
 The ``matches_*.png`` pictures need the rendered images, so only ``adapt sweep`` draws them;
@@ -26,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from adapt.evaluation.evaluate import THRESHOLDS
+from adapt.evaluation.evaluate import THRESHOLDS, metric_heading
 from adapt.evaluation.metrics import paired_difference, pairs_needed, resolvable_difference
 from adapt.evaluation.run import dump_json, restore_pairs, row_key, subset_order, summarise
 
@@ -310,7 +314,7 @@ def table_markdown(results: dict[str, Any]) -> str:
         "own data, not comparable cell by cell (see the protocol differences below).",
         "",
     ]
-    head = ["Model", "#train inst."] + [f"{label_subset(s)} @{t}" for s in cols for t in THRESHOLDS]
+    head = ["Model", "#train inst."] + _subset_heads(cols, "acc")
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "|".join(["---", "---:"] + ["---:"] * (len(head) - 2)) + "|")
     for m in results["models"]:
@@ -338,6 +342,12 @@ def table_markdown(results: dict[str, Any]) -> str:
         "Paper rows: OmniGlue (Jiang et al., CVPR 2024, arXiv:2405.12979), Table 4 "
         "(SuperPoint + DINOv2 on GSO, trained on sneakers, tested on all 17 categories); "
         "(+N%) is the paper's relative gain over its zero-shot row.",
+        "",
+        "Max-error accuracy (%) of the same models on the same pairs: share of test pairs whose "
+        "max(rotation, translation-direction error) is below 5 / 10 / 20 deg (the SuperGlue / "
+        "LightGlue convention; the paper reports no such numbers for GSO):",
+        "",
+        *_accuracy_table(results, cols, "acc_max"),
         "",
         "## What the test set resolves",
         "",
@@ -403,20 +413,46 @@ def label_subset(s: str) -> str:
     return {"hard": "Hard", "easy": "Easy", "all": "All"}.get(s, s)
 
 
+def _subset_heads(subsets: list[str], metric: str) -> list[str]:
+    """Column headings ``Hard rot acc@5`` ... of ``metric`` (a summary key before ``@``) per
+    subset and threshold."""
+    return [
+        f"{label_subset(s)} {metric_heading(f'{metric}@{t}')}" for s in subsets for t in THRESHOLDS
+    ]
+
+
+def _accuracy_table(results: dict[str, Any], subsets: list[str], metric: str) -> list[str]:
+    """Markdown lines of a table of one summary metric (``acc_max`` ...): one row per model,
+    a column per subset and threshold, no gains."""
+    head = ["Model", "#train inst.", *_subset_heads(subsets, metric)]
+    lines = ["| " + " | ".join(head) + " |"]
+    lines.append("|" + "|".join(["---", "---:"] + ["---:"] * (len(head) - 2)) + "|")
+    for m in results["models"]:
+        cells = [_model_name(m), "-" if m["instances"] is None else str(m["instances"])]
+        for s in subsets:
+            summ = m["summary"]["subsets"].get(s, {})
+            cells += [_f(summ.get(f"{metric}@{t}")) for t in THRESHOLDS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
 # ----------------------------------------------------------------------------- categories.md
 def categories_markdown(results: dict[str, Any]) -> str:
-    """``categories.md``: accuracy @5/10/20 per category and model, Hard and Easy."""
+    """``categories.md``: rotation and max-error accuracy @5/10/20 per category and model, Hard
+    and Easy."""
     subsets = _subsets(results)
     cats = sorted({p["category"] for m in results["models"] for p in m["pairs"]})
     lines = [
         "# Per-category pose accuracy (%)",
         "",
-        "Rotation error below 5 / 10 / 20 deg; n = test pairs of that category and subset.",
+        "rot acc: rotation error below 5 / 10 / 20 deg (the paper's metric); max(R,t) acc: "
+        "max(rotation, translation-direction error) below them; n = test pairs of that "
+        "category and subset.",
         "",
     ]
     head = ["Category", "Model", "#train inst."]
     for s in subsets:
-        head += [f"{label_subset(s)} n"] + [f"{label_subset(s)} @{t}" for t in THRESHOLDS]
+        head += [f"{label_subset(s)} n", *_subset_heads([s], "acc"), *_subset_heads([s], "acc_max")]
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "|".join(["---", "---", "---:"] + ["---:"] * (len(head) - 3)) + "|")
     for c in cats:
@@ -425,10 +461,10 @@ def categories_markdown(results: dict[str, Any]) -> str:
             for s in subsets:
                 summ = m["summary"]["categories"].get(s, {}).get(c)
                 if summ is None:
-                    cells += ["0"] + ["-"] * len(THRESHOLDS)
+                    cells += ["0"] + ["-"] * 2 * len(THRESHOLDS)
                     continue
                 cells.append(str(summ["n_pairs"]))
-                cells += [_f(summ.get(f"acc@{t}")) for t in THRESHOLDS]
+                cells += [_f(summ.get(f"{k}@{t}")) for k in ("acc", "acc_max") for t in THRESHOLDS]
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -436,6 +472,7 @@ def categories_markdown(results: dict[str, Any]) -> str:
 # ----------------------------------------------------------------------------- results.csv
 CSV_METRICS = (
     [f"acc@{t}" for t in THRESHOLDS]
+    + [f"acc_max@{t}" for t in THRESHOLDS]
     + [f"auc@{t}" for t in THRESHOLDS]
     + ["precision", "recall", "failures", "near_identity", "mean_matches"]
 )
@@ -538,7 +575,7 @@ def plot_gains(results: dict[str, Any], path: str | Path) -> Path:
                                 ms=3, capsize=2, label=name)  # fmt: skip
         ax.set_title(f"{label_subset(s)}")
         ax.set_xlabel("# training instances")
-        ax.set_ylabel("pose accuracy (%)")
+        ax.set_ylabel("pose accuracy (%, rotation error)")
         ax.set_xticks(results["instances"])
         ax.set_ylim(-3, 103)
         ax.grid(alpha=0.3)

@@ -155,3 +155,21 @@ def test_cli_writes_the_table_and_fails_clearly(tmp_path, capsys):
     assert "no results.json" in err and "adapt eval --out" in err
     assert main(["compare", str(ref)]) == 1
     assert "at least two runs" in capsys.readouterr().err
+
+
+def test_max_error_accuracy_beside_the_rotation_accuracy(tmp_path):
+    # Rotation errors of REF; the translation direction of every pair of object "a" is 25 deg
+    # off, so "a"'s max(R,t) error is 25 deg: a hit for rot acc, a miss for max(R,t) acc < 20.
+    rows = _pairs(REF)
+    for r in rows:
+        r["max_err"] = max(r["rot_err"], 25.0) if r["mesh_id"] == "a" else r["rot_err"]
+    ref = _write_eval(tmp_path / "ref", rows)
+    new = _write_eval(tmp_path / "new", _pairs(NEW))
+    result = compare_runs(load_runs(f"zero={ref}") + load_runs(f"tuned={new}"))
+    zero = next(r for r in result["rows"] if (r["run"], r["subset"]) == ("zero", "easy"))
+    # rot < 5 / 10 / 20: a/0, c/0 / a/0, c/0, c/1 / + c/2 of 9; max(R,t): a/0 no longer hits
+    assert zero["acc"] == pytest.approx([200 / 9, 300 / 9, 400 / 9])
+    assert zero["acc_max"] == pytest.approx([100 / 9, 200 / 9, 300 / 9])
+    text = compare_markdown(result)
+    assert "| rot acc@5/10/20 | max(R,t) acc@5/10/20 | rot gain @5/10/20 (SE) |" in text
+    assert "| zero | easy | 9 | 22.2 / 33.3 / 44.4 | 11.1 / 22.2 / 33.3 | reference |" in text

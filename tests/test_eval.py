@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -185,3 +186,57 @@ def test_match_threshold_and_keypoints_apply_to_every_learned_matcher(tmp_path):
     conf["eval"]["match_threshold"], conf["eval"]["max_keypoints"] = None, 0
     with pytest.raises(EvalError, match="max_keypoints"):
         load_eval_model("lightglue", conf)
+
+
+# ----------------------------------------------------------------------------- the two accuracies
+def _scored_row(pair_id: str, rot: float | None, trans: float | None) -> dict:
+    """A per-pair row as ``results.json`` holds it (errors in deg, ``None`` = failed pose)."""
+    failed = rot is None
+    return {
+        "pair_id": pair_id, "mesh_id": pair_id.split("/")[0], "category": "box",
+        "subset": "easy", "rot_err": rot, "trans_err": trans,
+        "max_err": None if failed else max(rot, trans), "failed": failed,
+        "near_identity": False, "n_matches": 20, "n_inliers": 10, "n_predicted": 20,
+        "n_correct": 10, "n_gt": 40,
+    }  # fmt: skip
+
+
+#: rotation / translation-direction errors (deg): the first pair's rotation is good but its
+#: translation direction is 30 deg off, the third is the other way round, the last failed.
+HAND_ROWS = [
+    _scored_row("a/0", 2.0, 30.0),
+    _scored_row("a/1", 3.0, 4.0),
+    _scored_row("b/0", 12.0, 1.0),
+    _scored_row("b/1", None, None),
+]
+
+
+def test_rotation_and_max_error_accuracies_on_hand_made_rows():
+    from adapt.evaluation.run import restore_pairs, summarise
+
+    summ = summarise(restore_pairs(HAND_ROWS))["all"]
+    # rotation below 5 / 10 / 20: {a/0, a/1} / {a/0, a/1} / {a/0, a/1, b/0} of 4 pairs
+    assert [summ[f"acc@{t}"] for t in (5, 10, 20)] == [50.0, 50.0, 75.0]
+    # max(rot, trans) 30 / 4 / 12 / inf: a/0 never counts, b/0 only at 20
+    assert [summ[f"acc_max@{t}"] for t in (5, 10, 20)] == [25.0, 25.0, 50.0]
+    assert summ["auc@20"] < summ["acc_max@20"]  # AUC integrates the same max-error curve
+
+
+def test_eval_table_names_the_error_of_each_accuracy():
+    from adapt.evaluation.run import format_eval_table, restore_pairs, summarise
+
+    results = {
+        "model": {"name": "m", "kind": "baseline", "matcher": "mnn", "guidance": "none"},
+        "estimator": "opencv", "background": {"kind": "black"}, "test_objects": ["a", "b"],
+        "held_out": {"how": "all"}, "summary": summarise(restore_pairs(HAND_ROWS)),
+    }  # fmt: skip
+    lines = format_eval_table(results).splitlines()
+    # columns are two or more spaces apart; a heading holds at most one space ("rot acc@5")
+    heads = re.split(r"\s{2,}", next(line for line in lines if line.startswith("subset")))
+    assert [h for h in heads if "@" in h] == [
+        f"{e} {k}@{t}" for e, k in (("rot", "acc"), ("max(R,t)", "acc"), ("max(R,t)", "auc"))
+        for t in (5, 10, 20)
+    ]  # fmt: skip
+    all_row = dict(zip(heads, re.split(r"\s{2,}", lines[-1])))
+    assert all_row["rot acc@5"] == "50.0" and all_row["max(R,t) acc@5"] == "25.0"
+    assert "rot acc = % of pairs with rotation error" in "\n".join(lines)

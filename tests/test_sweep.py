@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from adapt.cli import main
+from adapt.evaluation.evaluate import THRESHOLDS
 from adapt.evaluation.run import build_eval_config
 from adapt.sweep import SweepError, split_objects
 
@@ -63,10 +64,13 @@ def test_report_is_well_formed(swept):
         "matches_lightglue_hard_0.png",
     ]
     table = (out / "table.md").read_text()
-    assert "| Hard @5 | Hard @10 | Hard @20 | Easy @5 | Easy @10 | Easy @20 |" in table
+    rot = " | ".join(f"{s} rot acc@{t}" for s in ("Hard", "Easy") for t in (5, 10, 20))
+    max_err = " | ".join(f"{s} max(R,t) acc@{t}" for s in ("Hard", "Easy") for t in (5, 10, 20))
+    assert f"| Model | #train inst. | {rot} |" in table
+    assert f"| Model | #train inst. | {max_err} |" in table
     rows = [line for line in table.splitlines() if line.startswith("| LightGlue (ours)")]
-    assert len(rows) == 2 and rows[0].startswith("| LightGlue (ours) | 0 |")
-    assert rows[1].startswith("| LightGlue (ours) | 1 |") and rows[1].count("+-") == 6
+    assert len(rows) == 4  # zero-shot and tuned, in the rotation and the max-error table
+    assert rows[0].startswith("| LightGlue (ours) | 0 |") and rows[1].count("+-") == 6
     assert "| SIFT+MNN (ours, reference) | - |" in table
     assert "**OmniGlue (paper)**" in table and "**SuperGlue (paper)**" in table
     assert "| **OmniGlue (paper)** | 10 | 13.9 (+62%) |" in table  # Table 4 of the paper
@@ -112,7 +116,15 @@ def test_report_rebuilds_from_results_json_alone(swept, tmp_path, capsys):
     _, out, _ = swept
     alone = tmp_path / "alone"
     alone.mkdir()
-    shutil.copy(out / "results.json", alone / "results.json")
+    # as written before the max-error accuracy existed: summaries without acc_max@T
+    old = json.loads((out / "results.json").read_text())
+    for m in old["models"]:
+        groups = [m["summary"]["all"], *m["summary"]["subsets"].values()]
+        groups += [c for cats in m["summary"]["categories"].values() for c in cats.values()]
+        for summ in groups:
+            for th in THRESHOLDS:
+                del summ[f"acc_max@{th}"]
+    (alone / "results.json").write_text(json.dumps(old))
     assert main(["report", str(alone)]) == 0
     for name in ("table.md", "categories.md", "results.csv"):
         assert (alone / name).read_text() == (out / name).read_text(), name

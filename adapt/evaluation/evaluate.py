@@ -30,6 +30,19 @@ from synth.cameras import BASELINES
 
 THRESHOLDS = (5, 10, 20)
 
+#: Which error each thresholded summary key is computed on, as table headings name it.
+METRIC_ERRORS = {"acc": "rot", "acc_max": "max(R,t)", "auc": "max(R,t)"}
+
+
+def metric_heading(key: str) -> str:
+    """Table heading of a summary key that names its error: ``acc@5`` -> ``rot acc@5``,
+    ``acc_max@5`` -> ``max(R,t) acc@5``, ``auc@5`` -> ``max(R,t) auc@5``; others unchanged."""
+    name, sep, th = key.partition("@")
+    if not sep or name not in METRIC_ERRORS:
+        return key
+    return f"{METRIC_ERRORS[name]} {name.split('_')[0]}@{th}"
+
+
 #: A matching function: a batch of one pair (B=1 tensors) -> matches0 (N,) int numpy array.
 MatchFn = Callable[[dict[str, Tensor]], np.ndarray]
 
@@ -78,6 +91,13 @@ class EvalResult:
     estimator: str = ""
 
     def summary(self, pairs: list[dict[str, Any]] | None = None) -> dict[str, float]:
+        """Aggregates of per-pair rows (default: all of ``self.pairs``).
+
+        Two accuracies, in % of pairs, errors in deg, failures (``inf``) count as misses:
+        ``acc@T`` on the rotation error alone (the OmniGlue paper's GSO metric) and
+        ``acc_max@T`` on ``max_err`` = max(rotation, translation-direction error), the error
+        ``auc@T`` integrates (the SuperGlue / LightGlue convention), T in :data:`THRESHOLDS`.
+        """
         pairs = self.pairs if pairs is None else pairs
         if not pairs:
             return {"n_pairs": 0}
@@ -86,6 +106,8 @@ class EvalResult:
         out: dict[str, float] = {"n_pairs": len(pairs)}
         for th, v in pose_accuracy(rot, THRESHOLDS).items():
             out[f"acc@{th}"] = v
+        for th, v in pose_accuracy(mx, THRESHOLDS).items():
+            out[f"acc_max@{th}"] = v
         for th, v in pose_auc(mx, THRESHOLDS).items():
             out[f"auc@{th}"] = v
         n_pred = sum(p["n_predicted"] for p in pairs)

@@ -35,7 +35,13 @@ from typing import Any
 
 import numpy as np
 
-from adapt.evaluation.evaluate import THRESHOLDS, EvalResult, MatchFn, evaluate_pairs
+from adapt.evaluation.evaluate import (
+    THRESHOLDS,
+    EvalResult,
+    MatchFn,
+    evaluate_pairs,
+    metric_heading,
+)
 from adapt.evaluation.pose import PoseEstimator
 from synth.config import ConfigError, deep_update, load_recipe, merge, parse_overrides
 
@@ -592,9 +598,9 @@ def subset_order(names: Sequence[str]) -> list[str]:
 
 def format_eval_table(results: dict[str, Any]) -> str:
     """The printed table of :func:`run_eval` results: per subset, then per category."""
-    cols = [f"acc@{t}" for t in THRESHOLDS] + [f"auc@{t}" for t in THRESHOLDS]
+    cols = [f"{name}@{t}" for name in ("acc", "acc_max", "auc") for t in THRESHOLDS]
     cols += ["precision", "recall", "failures", "near_identity"]
-    heads = ["subset", "category", "pairs", *cols]
+    heads = ["subset", "category", "pairs", *(metric_heading(c) for c in cols)]
     rows = []
     summ = results["summary"]
     for s in subset_order(list(summ["subsets"])):
@@ -622,7 +628,8 @@ def format_eval_table(results: dict[str, Any]) -> str:
         f"pose estimator: {results['estimator']}",
         f"background: {results['background']['kind']}",
         f"test objects: {len(results['test_objects'])} ({results['held_out']['how']})",
-        "acc = % of pairs with rotation error < threshold (deg); auc on max(rot, transl. dir.); "
+        "rot acc = % of pairs with rotation error < threshold (deg; the paper's GSO metric); "
+        "max(R,t) acc / auc = accuracy / AUC on max(rotation, translation-direction error); "
         "precision/recall % vs depth GT; failures = no pose; near_identity = estimated "
         "rotation within 1 deg of identity",
     ]
