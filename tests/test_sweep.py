@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from adapt.cli import main
 from adapt.evaluation.evaluate import THRESHOLDS
-from adapt.evaluation.run import build_eval_config
+from adapt.evaluation.metrics import paired_difference
+from adapt.evaluation.run import build_eval_config, dump_json, restore_pairs, summarise
 from adapt.sweep import SweepError, split_objects
 
 TINY = [
@@ -54,6 +57,28 @@ def swept(demo_meshes, tmp_path_factory):
     return meshes, out, tmp / "cache"
 
 
+def _markdown_table(text: str, header_start: str) -> list[list[str]]:
+    """Cells of the Markdown table whose header row starts with ``header_start`` (header
+    first, separator row dropped)."""
+    lines = text.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(header_start))
+    rows = []
+    for line in lines[start:]:
+        if not line.startswith("|"):
+            break
+        rows.append([c.strip() for c in line.strip("|").split("|")])
+    return [rows[0], *rows[2:]]
+
+
+#: A table.md accuracy cell: "ACC" or "ACC (GAIN +- SE; REL%)" (SE "-" below 2 pairs).
+CELL = re.compile(r"^(-?\d+\.\d)(?: \(([+-]\d+\.\d) \+- (\d+\.\d|-); ([+-]\d+%|n/a)\))?$")
+
+
+def _success(rows: list[dict], th: float, error: str = "rot_err") -> dict[str, float]:
+    """1/0 per (subset, pair id): ``error`` (deg, failures inf) below ``th`` deg."""
+    return {(p["subset"], p["pair_id"]): float(p[error] < th) for p in restore_pairs(rows)}
+
+
 def test_report_is_well_formed(swept):
     _, out, _ = swept
     for name in REPORT_FILES:
@@ -64,10 +89,6 @@ def test_report_is_well_formed(swept):
         "matches_lightglue_hard_0.png",
     ]
     table = (out / "table.md").read_text()
-    rot = " | ".join(f"{s} rot acc@{t}" for s in ("Hard", "Easy") for t in (5, 10, 20))
-    max_err = " | ".join(f"{s} max(R,t) acc@{t}" for s in ("Hard", "Easy") for t in (5, 10, 20))
-    assert f"| Model | #train inst. | {rot} |" in table
-    assert f"| Model | #train inst. | {max_err} |" in table
     rows = [line for line in table.splitlines() if line.startswith("| LightGlue (ours)")]
     assert len(rows) == 4  # zero-shot and tuned, in the rotation and the max-error table
     assert rows[0].startswith("| LightGlue (ours) | 0 |") and rows[1].count("+-") == 6
@@ -79,6 +100,52 @@ def test_report_is_well_formed(swept):
         assert f"| {aspect} |" in table, aspect
     cats = (out / "categories.md").read_text()
     assert "| Category | Model |" in cats and "LightGlue (ours)" in cats
+
+
+def test_report_cells_are_the_per_pair_outcomes(swept):
+    """Every accuracy, gain and SE of table.md, recomputed from the per-pair rows."""
+    _, out, _ = swept
+    res = json.loads((out / "results.json").read_text())
+    table = (out / "table.md").read_text()
+    models = res["models"]
+    zero = next(m for m in models if m["kind"] == "zero-shot")
+    tuned = next(m for m in models if m["kind"] == "fine-tuned")
+    checked_gains = 0
+    for metric, error in (("rot", "rot_err"), ("max(R,t)", "max_err")):
+        head, *body = _markdown_table(table, f"| Model | #train inst. | Hard {metric} acc@5 |")
+        assert head[2:] == [f"{s} {metric} acc@{t}" for s in ("Hard", "Easy") for t in THRESHOLDS]
+        for m, cells in zip(models, body):
+            assert cells[1] == ("-" if m["instances"] is None else str(m["instances"]))
+            for cell, (subset, th) in zip(cells[2:], [(s, t) for s in ("hard", "easy")
+                                                        for t in THRESHOLDS]):  # fmt: skip
+                mine = _success([p for p in m["pairs"] if p["subset"] == subset], th, error)
+                acc, gain, se, rel = CELL.match(cell).groups()
+                assert float(acc) == pytest.approx(100 * np.mean(list(mine.values())), abs=0.05)
+                if metric == "max(R,t)" or m is not tuned:
+                    assert gain is None, cell  # gains are of the rotation accuracy only
+                    continue
+                ref = _success([p for p in zero["pairs"] if p["subset"] == subset], th)
+                keys = sorted(ref)
+                assert sorted(mine) == keys  # the same test pairs
+                acc0 = 100 * np.mean([ref[k] for k in keys])
+                assert float(gain) == pytest.approx(float(acc) - acc0, abs=0.1)
+                d = paired_difference([ref[k] for k in keys], [mine[k] for k in keys])
+                assert se == f"{100 * d['se']:.1f}"
+                assert rel == ("n/a" if acc0 == 0 else f"{100 * (float(acc) - acc0) / acc0:+.0f}%")
+                checked_gains += 1
+    assert checked_gains == 6
+    # results.json's summaries and results.csv hold the same numbers as the rows
+    with open(out / "results.csv") as f:
+        csv_rows = {(r["model"], r["subset"], r["category"]): r for r in csv.DictReader(f)}
+    for m in models:
+        assert m["summary"] == json.loads(dump_json(summarise(restore_pairs(m["pairs"]))))
+        for subset in ("hard", "easy", "all"):
+            rows = [p for p in m["pairs"] if subset in ("all", p["subset"])]
+            csv_row = csv_rows[m["key"], subset, "all"]
+            for key, error in (("acc", "rot_err"), ("acc_max", "max_err")):
+                for th in THRESHOLDS:
+                    acc = 100 * np.mean(list(_success(rows, th, error).values()))
+                    assert float(csv_row[f"{key}@{th}"]) == pytest.approx(acc, rel=1e-5)
 
 
 def test_results_hold_every_number(swept):
