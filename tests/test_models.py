@@ -381,6 +381,23 @@ def test_lightglue_training_forward_equals_kornia_without_adaptivity():
 
 
 # ----------------------------------------------------------------------------- precision
+#: Largest |P_bf16 - P_fp32| of an assignment probability under CPU bf16 autocast. Measured:
+#: 0.006 (omniglue, superglue: untrained TINY), 0.06 (lightglue: its trained weights, sharper
+#: assignments); Sinkhorn iterating in bf16 instead of float32 gives 0.04 / 0.16.
+BF16_MAX_PROB_DIFF = {"omniglue": 0.02, "superglue": 0.02, "lightglue": 0.15}
+
+
+def _loss_and_grads(model, data) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+    """Forward, mean total loss and backward: (outputs, loss, all parameter gradients
+    flattened into one vector)."""
+    model.zero_grad()
+    out = model(data)
+    loss = model.loss(out, data)["total"].mean()
+    loss.backward()
+    grads = [p.grad.flatten() for p in model.parameters() if p.grad is not None]
+    return out, loss.detach(), torch.cat(grads)
+
+
 @pytest.mark.parametrize("name", ["omniglue", "superglue", "lightglue"])
 def test_cpu_bf16_autocast_trains(name):
     conf = {} if name == "lightglue" else TINY
@@ -388,12 +405,17 @@ def test_cpu_bf16_autocast_trains(name):
     model = get_matcher(name, conf).train()
     data = collate([pair(13, 40, 30), pair(14, 30, 40)])
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        out = model(data)
-        loss = model.loss(out, data)["total"].mean()
+        out, loss, grads = _loss_and_grads(model, data)
     assert out["log_assignment"].dtype == torch.float32
-    loss.backward()
-    assert torch.isfinite(loss)
-    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+    assert torch.isfinite(loss) and torch.isfinite(grads).all()
+    # the same model and batch in float32: bf16 may round, not change the result
+    ref, ref_loss, ref_grads = _loss_and_grads(model, data)
+    prob_diff = (out["log_assignment"].exp() - ref["log_assignment"].exp()).abs().max()
+    assert prob_diff < BF16_MAX_PROB_DIFF[name]
+    assert float(loss) == pytest.approx(float(ref_loss), rel=0.02)  # measured at most 0.8 %
+    assert torch.nn.functional.cosine_similarity(grads, ref_grads, dim=0) > 0.99  # >= 0.996
+    agree = (out["matches0"] == ref["matches0"]).float().mean()
+    assert agree > 0.9  # as on CUDA; the untrained TINY models match nothing in either precision
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
