@@ -51,11 +51,18 @@ def run_eval_cli(
     return main(args)
 
 
+#: Views and keypoints enough for SIFT to find ~60-110 matches per Easy pair (with the TINY
+#: settings ~35, and the pose of 2 of the 3 Easy pairs is off by 30-40 deg).
+SIFT_VIEW = (
+    "render.camera.width=320", "render.camera.height=240", "features.extractor.max_keypoints=256"
+)  # fmt: skip
+
+
 def test_sift_mnn_is_deterministic(meshes, cache, tmp_path, capsys):
-    assert run_eval_cli(meshes, cache, "sift+mnn", tmp_path / "a") == 0
+    assert run_eval_cli(meshes, cache, "sift+mnn", tmp_path / "a", overrides=SIFT_VIEW) == 0
     printed = capsys.readouterr().out
     pngs = {p: p.stat().st_mtime_ns for p in cache.rglob("image0.png")}
-    assert run_eval_cli(meshes, cache, "sift+mnn", tmp_path / "b") == 0
+    assert run_eval_cli(meshes, cache, "sift+mnn", tmp_path / "b", overrides=SIFT_VIEW) == 0
     assert {p: p.stat().st_mtime_ns for p in cache.rglob("image0.png")} == pngs  # renders reused
     a = json.loads((tmp_path / "a" / "results.json").read_text())
     b = json.loads((tmp_path / "b" / "results.json").read_text())
@@ -70,6 +77,13 @@ def test_sift_mnn_is_deterministic(meshes, cache, tmp_path, capsys):
     assert a["background"]["kind"] == "black" and a["model"]["kind"] == "baseline"
     assert a["config"]["eval"]["pairs_per_object"] == 1
     assert f"pose estimator: {a['estimator']}" in printed and "near_identity" in printed
+    # Easy pairs (15-45 deg) of textured objects are solvable by SIFT+MNN: measured rotation
+    # errors 4.7 / 1.8 / 2.8 deg (acc@20 100 %); a wrong pose, intrinsics or matching step
+    # leaves them tens of degrees off. Floor: 2 of the 3 pairs within 20 deg.
+    easy = [p for p in a["pairs"] if p["subset"] == "easy"]
+    assert sum(p["rot_err"] is not None and p["rot_err"] < 20 for p in easy) >= 2
+    assert a["summary"]["subsets"]["easy"]["acc@20"] >= 60
+    assert a["summary"]["subsets"]["easy"]["precision"] >= 50  # measured 69 %
 
 
 def test_aliked_mnn_with_ratio_and_random_background(meshes, cache, tmp_path, capsys):
