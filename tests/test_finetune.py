@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from adapt.cli import main
 from adapt.finetune import FinetuneJob
-from synth.dataset import PairDataset
+from synth.dataset import PairDataset, read_image
 
 TINY = [
     "data.instances=1", "data.val_instances=1",
@@ -99,7 +101,24 @@ def test_match_command_draws_matches(finished, tmp_path, capsys):
     img0, img1 = (str(ds.root / rec.files[f"image{v}"]) for v in (0, 1))
     out = tmp_path / "viz.png"
     assert main(["match", img0, img1, "--ckpt", str(tmp / "ckpt"), "--out", str(out)]) == 0
-    assert out.stat().st_size > 1000 and "matches" in capsys.readouterr().out
+    printed = re.fullmatch(r"(\d+) matches; picture: (.+)", capsys.readouterr().out.strip())
+    assert printed is not None and printed.group(2) == str(out)
+    n = int(printed.group(1))
+    # The checkpoint run the way `adapt eval` runs it (its own feature cache and loader) on the
+    # same pair: the command must print and draw exactly these matches.
+    from adapt.data import MatchingPairs, collate
+    from adapt.evaluation.run import build_eval_config, load_eval_model
+    from adapt.viz import match_canvas
+
+    conf = build_eval_config(None, [f"data.cache_dir={tmp_path / 'cache'}", "eval.device=cpu"])
+    model = load_eval_model(str(tmp / "ckpt"), conf)
+    item = MatchingPairs([ds], model.features)[0]
+    m0 = np.asarray(model.match(collate([item])))
+    k0, k1 = item["keypoints0"].numpy(), item["keypoints1"].numpy()
+    assert n == int((m0 >= 0).sum()) > 0
+    expected = match_canvas(read_image(Path(img0)), read_image(Path(img1)), k0[m0 >= 0],
+                            k1[m0[m0 >= 0]], title=f"ckpt: {n} matches")  # fmt: skip
+    np.testing.assert_array_equal(read_image(out), expected)
 
 
 # ----------------------------------------------------------------------------- bad input
