@@ -239,10 +239,11 @@ def compare_markdown(result: dict[str, Any]) -> str:
     ths = "/".join(str(t) for t in result["thresholds"])
     lines = [
         f"Reference: **{result['reference']}**. rot acc = % of pairs with rotation error below "
-        f"{ths} deg (the paper's metric); max(R,t) acc = the same on max(rotation, "
-        "translation-direction error); gains (of rot acc) are paired (same pairs), in points, "
-        "with the pair standard error; the mean over the thresholds also gives the "
-        "object-clustered SE and the objects that got better / worse.",
+        f"{ths} deg (the paper's metric), max(R,t) acc = the same on max(rotation, translation-"
+        "direction error); gains (of rot acc) are paired (same pairs), in points, with the pair "
+        "standard error; "
+        "the mean over the thresholds also gives the object-clustered SE and the objects that "
+        "got better / worse.",
         "",
         f"| run | subset | pairs | rot acc@{ths} | max(R,t) acc@{ths} | rot gain @{ths} (SE) "
         "| mean gain (pair SE, object SE) | objects +/- | failures | precision |",
