@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 
@@ -113,8 +114,14 @@ class MatchingPipeline:
     card: dict[str, Any]
     device: torch.device
 
-    def match(self, image0: np.ndarray, image1: np.ndarray) -> dict[str, np.ndarray]:
+    def match(
+        self, image0: np.ndarray, image1: np.ndarray, long_side: int | None = None
+    ) -> dict[str, np.ndarray]:
         """Match two ``H x W x 3`` uint8 RGB images.
+
+        ``long_side`` (px): an image whose longer side exceeds it is matched at that size (as
+        LightGlue's ``resize``), which bounds the memory of the features (ALIKED on a 4000 x
+        3000 photo needs >22 GB); keypoints are returned in the original pixels all the same.
 
         Returns ``keypoints0`` (N x 2), ``keypoints1`` (M x 2), ``matches0`` (N, -1 = none),
         ``scores0`` (N) and the matched point arrays ``points0``/``points1`` (K x 2).
@@ -122,7 +129,10 @@ class MatchingPipeline:
         from adapt.data import _view_tensors, collate
 
         item: dict[str, torch.Tensor] = {}
-        for i, img in enumerate((image0, image1)):
+        scales = []
+        for i, image in enumerate((image0, image1)):
+            img, scale = resize_long_side(image, long_side)
+            scales.append(scale)
             feats = self.features(img)
             item.update(_view_tensors(feats, i, (img.shape[1], img.shape[0])))
         batch = {k: v.to(self.device) for k, v in collate([item]).items()}
@@ -130,8 +140,8 @@ class MatchingPipeline:
         with torch.no_grad():
             pred = self.matcher(batch)
         m0 = pred["matches0"][0].cpu().numpy()
-        k0 = item["keypoints0"].numpy()
-        k1 = item["keypoints1"].numpy()
+        k0 = to_original_pixels(item["keypoints0"].numpy(), scales[0])
+        k1 = to_original_pixels(item["keypoints1"].numpy(), scales[1])
         valid = m0 >= 0
         return {
             "keypoints0": k0,
@@ -141,6 +151,29 @@ class MatchingPipeline:
             "points0": k0[valid],
             "points1": k1[m0[valid]],
         }
+
+
+def resize_long_side(
+    image: np.ndarray, long_side: int | None
+) -> tuple[np.ndarray, tuple[float, float]]:
+    """``image`` (H x W x C) shrunk so that its longer side is at most ``long_side`` px (None or
+    0: unchanged; never enlarged), and the ``(sx, sy)`` factors new size / old size."""
+    h, w = image.shape[:2]
+    if not long_side or max(h, w) <= long_side:
+        return image, (1.0, 1.0)
+    f = long_side / max(h, w)
+    nw, nh = max(1, round(w * f)), max(1, round(h * f))
+    out = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+    return out, (nw / w, nh / h)
+
+
+def to_original_pixels(points: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
+    """``N x 2`` points of an image resized by ``scale`` = (sx, sy) back to the original
+    pixels; with pixel centres at integers, ``x = (x' + 0.5) / sx - 0.5``."""
+    if scale == (1.0, 1.0):
+        return points
+    s = np.asarray(scale, dtype=np.float64)
+    return ((points.astype(np.float64) + 0.5) / s - 0.5).astype(points.dtype)
 
 
 def build_matcher(card: dict[str, Any]) -> BaseMatcher:

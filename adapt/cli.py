@@ -69,7 +69,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
         from synth import dataset as ds
 
         out = Path(args.out)
-        records = ds.read_manifest(ds.shard_manifest_path(out, *shard))
+        manifest = ds.shard_manifest_path(out, *shard)
+        records = ds.read_manifest(manifest) if manifest.is_file() else []
         if records:
             sheet = contact_sheet(out, records, out / "preview.png")
             print(f"preview: {sheet}")
@@ -177,14 +178,32 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     return 0
 
 
+#: Images with a shorter side below this carry too few keypoints to match.
+MIN_MATCH_SIDE = 32
+
+
 def _cmd_match(args: argparse.Namespace) -> int:
     from adapt.checkpoints import load_pipeline
     from adapt.viz import draw_matches
     from synth.dataset import read_image
+    from synth.outputs import check_output_file
 
+    if args.resize < 0:
+        raise ConfigError(f"--resize {args.resize}: give a long side in pixels, or 0 for none")
+    check_output_file(args.out, "--out")  # before the match, not after it
+    images = []
+    for flag, path in (("image0", args.image0), ("image1", args.image1)):
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"{flag} {path} does not exist. Pass an image file")
+        img = read_image(Path(path))
+        if min(img.shape[:2]) < MIN_MATCH_SIDE:
+            print(f"adapt match: warning: {flag} {path} is only {img.shape[1]} x {img.shape[0]} "
+                  f"px; below {MIN_MATCH_SIDE} px a side expect few or no matches",
+                  file=sys.stderr)  # fmt: skip
+        images.append(img)
+    img0, img1 = images
     pipe = load_pipeline(args.ckpt, which=args.which, device=args.device, cache_dir="")
-    img0, img1 = read_image(Path(args.image0)), read_image(Path(args.image1))
-    res = pipe.match(img0, img1)
+    res = pipe.match(img0, img1, long_side=args.resize)
     n = len(res["points0"])
     draw_matches(img0, img1, res["points0"], res["points1"], args.out,
                  title=f"{Path(args.ckpt).name}: {n} matches")  # fmt: skip
@@ -267,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Low-shot domain adaptation of learned image matchers from rendered meshes.",
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument(
+        "--debug", action="store_true", help="show the traceback of an error (for bug reports)"
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
@@ -348,6 +370,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--which", default="best", help="best | last")
     p.add_argument("--out", default="matches.png", help="output picture")
     p.add_argument("--device", default="auto")
+    p.add_argument(
+        "--resize",
+        type=int,
+        default=800,
+        help="match at most this long side in px, default 800 (peak memory 1.7 GB on a "
+        "4000x3000 photo, bench/match_memory.py; 1024: 2.3 GB); keypoints are mapped back to "
+        "the original pixels; 0 = full size",
+    )
     p.set_defaults(func=_cmd_match)
 
     p = sub.add_parser(
@@ -440,6 +470,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n", type=int, default=6, help="number of objects")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_cmd_demo_meshes)
+    for command in sub.choices.values():
+        # also after the command (`adapt render ... --debug`); SUPPRESS keeps a --debug given
+        # before the command
+        command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                             help="show the traceback of an error (for bug reports)")  # fmt: skip
     return parser
 
 
@@ -460,26 +495,44 @@ def configure_cpu_runtime() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; every error becomes one line ``adapt CMD: error: ...`` (a traceback
+    only with ``--debug``): exit 2 for bad input, 1 for a failure of the run, 130 on Ctrl-C."""
     configure_cpu_runtime()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except ConfigError as e:
-        print(f"adapt {args.command}: config error: {e}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print(f"adapt {args.command}: interrupted", file=sys.stderr)
         return 130
     except Exception as e:  # noqa: BLE001 - user-facing errors become one line, not a traceback
-        known = _user_errors()
-        if isinstance(e, known):
-            print(f"adapt {args.command}: error: {e}", file=sys.stderr)
-            return 1
-        raise
+        if getattr(args, "debug", False):
+            raise
+        code, message = describe_error(e)
+        print(f"adapt {args.command}: error: {message}", file=sys.stderr)
+        return code
 
 
-def _user_errors() -> tuple[type[BaseException], ...]:
+def describe_error(e: BaseException) -> tuple[int, str]:
+    """``(exit code, message)`` of an error that ends a command: 2 for bad input (settings,
+    paths, meshes, checkpoints that do not fit), 1 for a failure of the run itself."""
+    if isinstance(e, _input_errors()):
+        return 2, str(e)
+    if isinstance(e, _run_errors()):
+        return 1, str(e)
+    if isinstance(e, OSError):
+        where = f" ({e.filename})" if e.filename else ""
+        return 1, (
+            f"{e.strerror or e}{where}. Check that the path exists and can be written, and "
+            "that the disk has space; rerun with --debug for the traceback"
+        )
+    return 1, (
+        f"unexpected {type(e).__name__}: {e}. This is a bug: rerun with --debug and report the "
+        "traceback"
+    )
+
+
+def _input_errors() -> tuple[type[BaseException], ...]:
     from adapt.checkpoints import CheckpointMismatch
     from adapt.compare import CompareError
     from adapt.evaluation.run import EvalError
@@ -488,14 +541,15 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from adapt.megadepth import MegaDepthError
     from adapt.pretrain import PretrainError
     from adapt.sweep import SweepError
-    from adapt.training import TrainingError
-    from adapt.training.checkpoint import WeightsError
     from adapt.weights import WeightsNotFound
     from synth.dataset import DatasetError
     from synth.meshes import MeshError
+    from synth.outputs import OutputPathError
     from synth.pipeline import RenderJobError
 
     return (
+        ConfigError,
+        OutputPathError,
         RenderJobError,
         DatasetError,
         MeshError,
@@ -508,11 +562,18 @@ def _user_errors() -> tuple[type[BaseException], ...]:
         SweepError,
         CheckpointMismatch,
         CompareError,
-        TrainingError,
-        WeightsError,
         FileNotFoundError,
+        NotADirectoryError,
         ValueError,
     )
+
+
+def _run_errors() -> tuple[type[BaseException], ...]:
+    from adapt.training import TrainingError
+    from adapt.training.checkpoint import CheckpointError, WeightsError
+    from synth.outputs import WriteFailed
+
+    return (TrainingError, CheckpointError, WeightsError, WriteFailed)
 
 
 if __name__ == "__main__":

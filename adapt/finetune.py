@@ -35,9 +35,10 @@ from adapt.recipe import recipe_schema
 from adapt.training import Trainer
 from synth.cameras import parse_baseline
 from synth.config import ConfigError, merge
-from synth.dataset import PairDataset
+from synth.dataset import DATASET_INFO, PairDataset
 from synth.gt import KeypointLabeler
 from synth.meshes import MeshError, MeshRecord, load_mesh, scan_meshes
+from synth.outputs import check_output_dir
 from synth.pipeline import DEFAULT_RENDER_CONF, run_render
 
 log = logging.getLogger("adapt.finetune")
@@ -183,6 +184,8 @@ def render_sets(
         if summary.failed_pairs:
             log.warning("%d pairs could not be rendered: %s", len(summary.failed_pairs),
                         summary.failed_pairs[:3])  # fmt: skip
+        if summary.rendered + summary.reused == 0 and not (folder / DATASET_INFO).is_file():
+            continue  # not one pair of this baseline rendered (the warning above says why)
         out.append(PairDataset(folder, mesh_ids=ids))
     return out
 
@@ -243,13 +246,9 @@ class FinetuneJob:
                     f"--base {base} is a {base_name or 'unknown'} checkpoint, not {name}; pass "
                     f"a {name} checkpoint or --matcher {base_name}"
                 )
-        try:
-            self.out.mkdir(parents=True, exist_ok=True)
-            probe = self.out / ".write-test"
-            probe.write_text("")
-            probe.unlink()
-        except OSError as e:
-            raise FinetuneError(f"cannot write to --out {self.out}: {e}") from e
+        # Checked, not created: a run that fails a later check leaves no empty --out behind.
+        check_output_dir(self.out, "--out")
+        check_output_dir(data["cache_dir"], "data.cache_dir")
         if not resume and (self.out / "checkpoint.json").exists():
             raise FinetuneError(
                 f"{self.out} already holds a run; pass --resume or choose another --out"

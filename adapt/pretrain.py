@@ -54,6 +54,7 @@ from adapt.training.engine import derive_seed
 from adapt.weights import sha256_file
 from synth.config import ConfigError, deep_update, load_recipe, merge, parse_overrides
 from synth.gt import KeypointLabeler
+from synth.outputs import check_output_dir
 
 log = logging.getLogger("adapt.pretrain")
 
@@ -290,13 +291,7 @@ class PretrainJob:
         self.name = name = mc.pop("name")
         if name not in MATCHERS or name == "lightglue":
             raise ConfigError(f"matcher must be omniglue or superglue, got {name!r}")
-        try:
-            self.out.mkdir(parents=True, exist_ok=True)
-            probe = self.out / ".write-test"
-            probe.write_text("")
-            probe.unlink()
-        except OSError as e:
-            raise PretrainError(f"cannot write to --out {self.out}: {e}") from e
+        check_output_dir(self.out, "--out")
         if not resume and (self.out / "checkpoint.json").exists():
             raise PretrainError(
                 f"{self.out} already holds a run; pass --resume or choose another --out"

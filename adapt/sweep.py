@@ -55,6 +55,7 @@ from adapt.evaluation.run import (
 )
 from adapt.recipe import recipe_schema
 from synth.config import merge
+from synth.outputs import check_output_dir
 
 log = logging.getLogger("adapt.sweep")
 
@@ -387,10 +388,9 @@ def run_sweep(
     bad = [b for b in baselines if b not in BASELINE_MATCHERS]
     if bad:
         raise SweepError(f"unknown sweep.baselines {bad}; valid: {', '.join(BASELINE_MATCHERS)}")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise SweepError(f"cannot write to --out {out}: {e}") from e
+    check_output_dir(out, "--out")
+    check_output_dir(conf["data"]["cache_dir"], "data.cache_dir")
+    out.mkdir(parents=True, exist_ok=True)
 
     records = scan_loadable(meshes, conf)
     if conf["data"]["category"] is not None:

@@ -164,8 +164,32 @@ def pair_dir(root: Path, pid: str) -> Path:
     return Path(root) / PAIRS_DIR / pid
 
 
+#: The files of a finished pair besides its ``pair.json``.
+PAIR_FILES = tuple(f"{kind}{v}.{ext}" for v in (0, 1) for kind, ext in
+                   (("image", "png"), ("depth", "npz"), ("mask", "png")))  # fmt: skip
+_PNG_END = b"IEND\xaeB`\x82"
+
+
 def pair_is_done(root: Path, pid: str) -> bool:
-    return (pair_dir(root, pid) / PAIR_RECORD).is_file()
+    """Whether the pair is finished and intact: its ``pair.json`` and all its files, each
+    complete (a PNG ends with its IEND chunk, a depth ``.npz`` has its zip directory), so that
+    a rerun renders a damaged pair again instead of counting it as done."""
+    d = pair_dir(root, pid)
+    if not (d / PAIR_RECORD).is_file():
+        return False
+    for name in PAIR_FILES:
+        path = d / name
+        try:
+            if name.endswith(".png"):
+                with open(path, "rb") as f:
+                    f.seek(-len(_PNG_END), os.SEEK_END)
+                    if f.read() != _PNG_END:
+                        return False
+            elif not zipfile.is_zipfile(path):
+                return False
+        except OSError:
+            return False
+    return True
 
 
 def write_pair(
@@ -242,19 +266,37 @@ def merge_manifests(root: Path) -> int:
     return write_manifest(root / MANIFEST, merged.values())
 
 
+def check_dataset_info(root: Path, render_conf: dict) -> bool:
+    """Whether ``root`` already has a ``dataset.json``; refuses one of other render settings.
+
+    Raises:
+        DatasetError: ``root`` holds pairs rendered with other settings, or an unreadable
+            ``dataset.json``.
+    """
+    path = Path(root) / DATASET_INFO
+    if not path.is_file():
+        return False
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise DatasetError(
+            f"{path} is unreadable ({e}). Remove it (and the folder, if it holds no pairs you "
+            "need) or use another --out folder"
+        ) from e
+    if old.get("render") != render_conf:
+        raise DatasetError(
+            f"{root} already holds pairs rendered with other settings; "
+            "use another --out folder or remove it"
+        )
+    return True
+
+
 def write_dataset_info(root: Path, render_conf: dict) -> None:
     """``dataset.json``: format version and the render settings; refuses to mix settings."""
-    path = Path(root) / DATASET_INFO
-    info = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "render": render_conf}
-    if path.is_file():
-        old = json.loads(path.read_text())
-        if old.get("render") != render_conf:
-            raise DatasetError(
-                f"{root} already holds pairs rendered with other settings; "
-                "use another --out folder or remove it"
-            )
+    if check_dataset_info(root, render_conf):
         return
-    write_json(path, info)
+    info = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "render": render_conf}
+    write_json(Path(root) / DATASET_INFO, info)
 
 
 # ----------------------------------------------------------------------------- reader

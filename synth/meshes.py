@@ -262,7 +262,13 @@ def _detect_objects(folder: Path, root: Path, entries: list[Path]) -> list[MeshR
         category = _fuel_category(folder / "metadata.pbtxt") or _default_category(obj_id)
         return [MeshRecord(obj_id, category, fuel, tex if tex.is_file() else None, "gso_fuel")]
 
-    files = [p for p in entries if p.suffix.lower() in MESH_SUFFIXES and p.is_file()]
+    # A dangling link is kept as an object so that loading it fails with a message and the
+    # object is listed among the skipped ones instead of vanishing from the scan.
+    files = [
+        p
+        for p in entries
+        if p.suffix.lower() in MESH_SUFFIXES and (p.is_file() or _dangling_link(p))
+    ]
     if not files:
         return []
     names = {p.name: p for p in files}
@@ -287,6 +293,10 @@ def _detect_objects(folder: Path, root: Path, entries: list[Path]) -> list[MeshR
         return [_generic_record(obj_id, chosen[0])]
     # Loose files (several meshes in one folder, or meshes directly in the root).
     return [_generic_record(_rel_id(p.with_suffix(""), root), p) for p in sorted(chosen)]
+
+
+def _dangling_link(path: Path) -> bool:
+    return path.is_symlink() and not path.exists()
 
 
 def _format_rank(path: Path) -> int:
@@ -441,13 +451,31 @@ def load_mesh(record: MeshRecord) -> LoadedMesh:
 
     Raises:
         MeshError: unreadable or corrupt file, no faces, non-finite vertices, no UVs and no
-            vertex colours, UVs whose texture image is missing or unreadable.
+            vertex colours, UVs whose texture image is missing or unreadable; any other error
+            of the decoders too, so that callers skip the object instead of stopping.
     """
     path = Path(record.path)
 
     def fail(problem: str, fix: str) -> MeshError:
         return MeshError(record.mesh_id, path, problem, fix)
 
+    try:
+        return _load_mesh(record, path, fail)
+    except MeshError:
+        raise
+    except Exception as e:  # a decoder error that the checks below did not anticipate
+        raise fail(
+            f"cannot load it ({type(e).__name__}: {e})", "re-export or re-download the mesh"
+        ) from e
+
+
+def _load_mesh(record: MeshRecord, path: Path, fail) -> LoadedMesh:
+
+    if _dangling_link(path):
+        raise fail(
+            f"the mesh file is a symbolic link to {os.readlink(path)}, which does not exist",
+            "point the link at the real file or copy the file in its place",
+        )
     if not path.is_file():
         raise fail("the mesh file does not exist", "re-run scan_meshes on the folder")
     obj_text = None
@@ -456,8 +484,16 @@ def load_mesh(record: MeshRecord) -> LoadedMesh:
             obj_text = _decode(path.read_bytes())
         except OSError as e:
             raise fail(f"cannot read the file ({e})", "check the file permissions") from e
+    if obj_text is not None and not _looks_like_obj(obj_text):
+        raise fail(
+            "the file is not an OBJ file (no vertex 'v' or face 'f' lines; it looks like "
+            "binary data or another format)",
+            "re-export or re-download it as a Wavefront OBJ",
+        )
     scene = _read_scene(path, obj_text, record.layout, fail)
-    parts = _scene_parts(scene, fail)
+    # trimesh reads MTL textures from bytes, so their images do not know their file name.
+    texture = record.texture or (_single_texture(path) if obj_text is not None else None)
+    parts = _scene_parts(scene, fail, texture.name if texture is not None else None)
 
     if record.layout in ("gso", "gso_fuel"):
         tex = record.texture
@@ -524,7 +560,12 @@ def _read_scene(path: Path, obj_text: str | None, layout: str, fail) -> trimesh.
         ) from e
 
 
-def _scene_parts(scene: trimesh.Scene, fail) -> list[_Part]:
+def _looks_like_obj(obj_text: str) -> bool:
+    """Whether the text has an OBJ vertex line (a point cloud OBJ has one and no faces)."""
+    return re.search(r"^[ \t]*v[ \t]+[-+.\d]", obj_text, re.M) is not None
+
+
+def _scene_parts(scene: trimesh.Scene, fail, texture_name: str | None = None) -> list[_Part]:
     """Every triangle mesh in the scene, with its node transform applied."""
     parts = []
     for node in scene.graph.nodes_geometry:
@@ -532,11 +573,13 @@ def _scene_parts(scene: trimesh.Scene, fail) -> list[_Part]:
         geom = scene.geometry.get(name)
         if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
             continue
-        parts.append(_to_part(geom, np.asarray(transform, np.float64), fail))
+        parts.append(_to_part(geom, np.asarray(transform, np.float64), fail, texture_name))
     return parts
 
 
-def _to_part(geom: trimesh.Trimesh, transform: np.ndarray, fail) -> _Part:
+def _to_part(
+    geom: trimesh.Trimesh, transform: np.ndarray, fail, texture_name: str | None = None
+) -> _Part:
     vertices = np.asarray(geom.vertices, np.float64)
     faces = np.asarray(geom.faces, np.int64)
     normals = None
@@ -560,7 +603,7 @@ def _to_part(geom: trimesh.Trimesh, transform: np.ndarray, fail) -> _Part:
             part.uv = np.asarray(uv, np.float64)[:, :2]
             image = _material_image(material)
             if image is not None:
-                _set_texture(part, _texture_rgb(image, material))
+                _set_texture(part, _decoded_texture(image, material, fail, texture_name))
         if part.image is None and part.flat is None and material is not None:
             part.flat = _material_color(material)
     elif isinstance(visual, trimesh.visual.ColorVisuals):
@@ -610,6 +653,22 @@ def _texture_rgb(image: Image.Image, material) -> Image.Image:
             arr = np.asarray(rgb, np.float64) * f
             rgb = Image.fromarray(np.clip(arr + 0.5, 0, 255).astype(np.uint8))
     return rgb
+
+
+def _decoded_texture(
+    image: Image.Image, material, fail, texture_name: str | None = None
+) -> Image.Image:
+    """:func:`_texture_rgb` of a material image, which trimesh opens lazily: a truncated or
+    corrupt file only fails when its pixels are decoded here, so name the file."""
+    try:
+        return _texture_rgb(image, material)
+    except Exception as e:  # PIL raises OSError, SyntaxError, ValueError, zlib.error, ...
+        name = Path(getattr(image, "filename", "") or "").name or texture_name
+        name = name or "(embedded in the mesh)"
+        raise fail(
+            f"cannot decode texture image {name} ({type(e).__name__}: {e})",
+            "re-export or re-download the texture",
+        ) from e
 
 
 def _material_color(material) -> np.ndarray:

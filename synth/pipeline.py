@@ -24,6 +24,7 @@ from synth.cameras import CameraPair, CameraSampler, parse_baseline
 from synth.config import merge
 from synth.gt import correspondence_field
 from synth.meshes import LoadedMesh, MeshError, MeshRecord, load_mesh, scan_meshes
+from synth.outputs import check_output_dir, write_failure
 from synth.render import BackgroundSampler, LightingSampler, Renderer, composite
 
 
@@ -135,6 +136,7 @@ class PairRenderer:
         self._meshes: OrderedDict[str, LoadedMesh] = OrderedDict()
         self._mesh_errors: dict[str, str] = {}
         self._cache_size = mesh_cache_size
+        self._info_written = False
 
     def close(self) -> None:
         self.renderer.close()
@@ -200,6 +202,9 @@ class PairRenderer:
             attempts=attempts,
             background=self.conf["background"]["kind"],
         )
+        if not self._info_written:  # before the first pair.json: a finished pair is described
+            ds.write_dataset_info(self.out, self.conf)
+            self._info_written = True
         ds.write_pair(
             self.out,
             rec,
@@ -281,8 +286,17 @@ def run_render(
     start = time.perf_counter()
     conf = normalise_render_conf(conf)
     meshes, out = Path(meshes), Path(out)
+    if meshes.is_file():
+        raise RenderJobError(
+            f"--meshes {meshes} is a file, not a folder. Pass the folder that holds it "
+            f"({meshes.parent})"
+        )
     if not meshes.is_dir():
-        raise RenderJobError(f"mesh folder {meshes} does not exist")
+        raise RenderJobError(
+            f"--meshes {meshes} does not exist. Pass the folder that holds your meshes"
+        )
+    if workers < 1:
+        raise RenderJobError(f"--workers {workers}: need at least 1 render process")
     records = scan_meshes(meshes, conf["categories_csv"])
     if mesh_ids is not None:
         known = {r.mesh_id for r in records}
@@ -296,11 +310,10 @@ def run_render(
             f"no meshes (OBJ, GLB/GLTF, PLY) found under {meshes}; see docs/dataset-format.md "
             "for the layouts that are recognised"
         )
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        ds.write_dataset_info(out, conf)
-    except PermissionError as e:
-        raise RenderJobError(f"cannot write to {out}: {e}") from e
+    check_output_dir(out)
+    # Refuse a folder of other settings now; dataset.json itself is written with the first
+    # finished pair, so a run that renders nothing leaves nothing that claims otherwise.
+    ds.check_dataset_info(out, conf)
 
     planned = plan_pairs(records, conf["pairs_per_mesh"], shard)
     todo = [(r, k) for r, k in planned if not ds.pair_is_done(out, ds.pair_id(r.mesh_id, k))]
@@ -321,6 +334,7 @@ def run_render(
             on_result(res)
 
     bar = _progress(len(todo), progress, desc=f"render {out.name}")
+    resume = "rerun the same command: finished pairs are kept and skipped"
     try:
         if workers <= 1:
             worker = PairRenderer(conf, out)
@@ -337,6 +351,8 @@ def run_render(
                 for res in pool.imap(_run_task, todo, chunksize=1):
                     handle(res)
                     bar.update(1)
+    except OSError as e:
+        raise write_failure(e, out, resume) from e
     finally:
         bar.close()
 
@@ -350,9 +366,14 @@ def run_render(
         # Keep the pairs of objects rendered into this folder by earlier, filtered runs.
         for rec in ds.read_manifest(shard_manifest):
             done.setdefault(rec.pair_id, rec)
-    ds.write_manifest(shard_manifest, done.values())
-    if shard[1] == 1:
-        ds.merge_manifests(out)
+    if done or shard_manifest.is_file():
+        try:
+            ds.write_dataset_info(out, conf)
+            ds.write_manifest(shard_manifest, done.values())
+            if shard[1] == 1:
+                ds.merge_manifests(out)
+        except OSError as e:
+            raise write_failure(e, out, resume) from e
     summary.seconds = time.perf_counter() - start
     return summary
 

@@ -150,8 +150,8 @@ def test_cli_writes_the_table_and_fails_clearly(tmp_path, capsys):
     out = tmp_path / "cmp" / "table.md"
     assert main(["compare", f"zero={ref}", f"tuned={new}", "--out", str(out)]) == 0
     assert "| tuned | easy | 9 |" in out.read_text()
-    assert main(["compare", str(ref), str(tmp_path / "missing")]) == 1
+    assert main(["compare", str(ref), str(tmp_path / "missing")]) == 2
     err = capsys.readouterr().err
     assert "no results.json" in err and "adapt eval --out" in err
-    assert main(["compare", str(ref)]) == 1
+    assert main(["compare", str(ref)]) == 2
     assert "at least two runs" in capsys.readouterr().err

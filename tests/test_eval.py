@@ -123,7 +123,7 @@ def test_held_out_excludes_the_cards_objects(meshes, cache, tmp_path, capsys):
     rc = run_eval_cli(
         meshes, cache, str(ckpt), tmp_path / "o2", overrides=(f"eval.test_ids=[{ids[0]}]",)
     )
-    assert rc == 1 and "trained or validated on" in capsys.readouterr().err
+    assert rc == 2 and "trained or validated on" in capsys.readouterr().err
 
 
 def test_held_out_selection_rules():
@@ -156,7 +156,7 @@ def test_parse_baselines():
 
 def test_unknown_checkpoint(meshes, cache, tmp_path, capsys):
     rc = run_eval_cli(meshes, cache, str(tmp_path / "nope"), tmp_path / "o")
-    assert rc == 1 and "sift+mnn" in capsys.readouterr().err
+    assert rc == 2 and "sift+mnn" in capsys.readouterr().err
 
 
 def test_match_threshold_and_keypoints_apply_to_every_learned_matcher(tmp_path):

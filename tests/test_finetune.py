@@ -111,14 +111,14 @@ def run_cli(args, capsys) -> tuple[int, str]:
 def test_empty_folder(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     rc, err = run_cli(["--meshes", str(tmp_path / "empty"), "--out", str(tmp_path / "o")], capsys)
-    assert rc == 1 and "no meshes" in err
+    assert rc == 2 and "no meshes" in err
 
 
 def test_more_instances_than_meshes(meshes, tmp_path, capsys):
     rc, err = run_cli(
         ["--meshes", str(meshes), "--out", str(tmp_path / "o"), "--instances", "7"], capsys
     )
-    assert rc == 1 and "only 3 meshes" in err
+    assert rc == 2 and "only 3 meshes" in err
 
 
 def test_all_meshes_fail_to_load(tmp_path, capsys):
@@ -126,14 +126,14 @@ def test_all_meshes_fail_to_load(tmp_path, capsys):
     bad.mkdir(parents=True)
     (bad / "model.obj").write_text("this is not an obj\n")
     rc, err = run_cli(["--meshes", str(tmp_path / "bad"), "--out", str(tmp_path / "o")], capsys)
-    assert rc == 1 and ("could be loaded" in err or "no meshes" in err)
+    assert rc == 2 and ("could be loaded" in err or "no meshes" in err)
 
 
 def test_unwritable_output(meshes, tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("")
     rc, err = run_cli(["--meshes", str(meshes), "--out", str(blocker / "sub")], capsys)
-    assert rc == 1 and "cannot write" in err
+    assert rc == 2 and "cannot write" in err
 
 
 def test_base_of_another_matcher(meshes, tmp_path, capsys):
@@ -144,13 +144,13 @@ def test_base_of_another_matcher(meshes, tmp_path, capsys):
     rc, err = run_cli(
         ["--meshes", str(meshes), "--out", str(tmp_path / "o"), "--base", str(base)], capsys
     )
-    assert rc == 1 and "superglue checkpoint, not lightglue" in err
+    assert rc == 2 and "superglue checkpoint, not lightglue" in err
 
 
 def test_existing_run_needs_resume(finished, meshes, capsys):
     tmp = finished[0]
     rc, err = run_cli(["--meshes", str(meshes), "--out", str(tmp / "ckpt")], capsys)
-    assert rc == 1 and "--resume" in err
+    assert rc == 2 and "--resume" in err
 
 
 def test_resuming_a_finished_run_says_there_is_nothing_to_train(finished, meshes, tmp_path, capsys):

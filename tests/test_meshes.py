@@ -447,7 +447,7 @@ def _corrupt_texture(root: Path) -> None:
     [
         (_corrupt_glb, "corrupt"),
         (_corrupt_ply, "corrupt"),
-        (_binary_obj, "no triangle faces"),
+        (_binary_obj, "not an OBJ file"),
         (_no_uv_no_colours, "no UVs and no vertex colours"),
         (_mtl_missing_texture, "names texture 'tex.png' which is missing"),
         (_mtl_texture_case, "case-sensitive"),

@@ -118,7 +118,7 @@ def test_report_rebuilds_from_results_json_alone(swept, tmp_path, capsys):
         assert (alone / name).read_text() == (out / name).read_text(), name
     assert (alone / "gains.png").stat().st_size > 0
     capsys.readouterr()
-    assert main(["report", str(tmp_path / "missing")]) == 1
+    assert main(["report", str(tmp_path / "missing")]) == 2
     assert "adapt sweep" in capsys.readouterr().err
 
 
@@ -154,7 +154,7 @@ def test_split_is_nested_and_deterministic():
 def test_too_many_instances_fail_before_work(swept, tmp_path, capsys):
     meshes, _, cache = swept
     args = sweep_args(meshes, tmp_path / "r", cache) + ["sweep.instances=[0,5]"]
-    assert main(args) == 1
+    assert main(args) == 2
     assert "training pool has only" in capsys.readouterr().err
 
 

@@ -38,6 +38,7 @@ import numpy as np
 from adapt.evaluation.evaluate import THRESHOLDS, EvalResult, MatchFn, evaluate_pairs
 from adapt.evaluation.pose import PoseEstimator
 from synth.config import ConfigError, deep_update, load_recipe, merge, parse_overrides
+from synth.outputs import check_output_dir
 
 log = logging.getLogger("adapt.eval")
 
@@ -544,11 +545,8 @@ def run_eval(
     start = time.time()
     conf = merge(eval_schema(), conf)
     parse_baselines(conf["eval"]["baselines"])  # fail fast on a bad spec
-    out = Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise EvalError(f"cannot write to --out {out}: {e}") from e
+    out = check_output_dir(out, "--out")
+    check_output_dir(conf["data"]["cache_dir"], "data.cache_dir")
     model = load_eval_model(ckpt, conf)
     records = scan_loadable(meshes, conf)
     objects, held = held_out_objects(records, conf["eval"]["test_ids"], model.card)

@@ -1,0 +1,123 @@
+"""Checks of the paths that commands write to, run before any long work.
+
+Every command (render, finetune, eval, sweep, pretrain, match) names its outputs with a flag or
+a config key; :func:`check_output_dir` and :func:`check_output_file` say in one line, naming that
+flag or key, why a path cannot be written (under a file, is a file, read-only, a virtual file
+system such as ``/proc``) and leave nothing behind. :func:`write_failure` turns an ``OSError``
+met while writing (a full disk, above all) into a message with the next step.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+#: errno values that mean "the disk (or the user's quota) is full".
+_DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+class OutputPathError(ValueError):
+    """An output path that cannot be written: bad input, found before the work starts."""
+
+
+class WriteFailed(RuntimeError):
+    """Writing results failed during the run (a full disk, a vanished folder)."""
+
+
+def _existing_ancestor(path: Path) -> Path:
+    p = path
+    while not p.exists() and not p.is_symlink() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def check_output_dir(path: str | Path, what: str = "--out") -> Path:
+    """Check that ``path`` is, or can be created as, a writable folder; create nothing.
+
+    The folders that a test write needs are created and removed again, so a command that fails
+    later on another check leaves no empty output folder behind.
+
+    Raises:
+        OutputPathError: naming ``what`` (the flag or key), the path, the reason and a fix.
+    """
+    path = Path(path).expanduser()
+    if path.exists() and not path.is_dir():
+        raise OutputPathError(
+            f"{what} {path} is a file, not a folder. Choose another {what} or remove the file"
+        )
+    base = _existing_ancestor(path)
+    if base.exists() and not base.is_dir():
+        raise OutputPathError(
+            f"{what} {path} lies under {base}, which is a file. Choose a {what} outside it"
+        )
+    created: list[Path] = []
+    try:
+        p = path
+        missing = []
+        while not p.exists():
+            missing.append(p)
+            p = p.parent
+        for folder in reversed(missing):
+            folder.mkdir()
+            created.append(folder)
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".write-test-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        reason = _reason(e)
+        if e.errno == errno.ENOENT:  # the parent exists but takes no new entries (/proc, /sys)
+            reason = f"{base} does not accept new files or folders"
+        raise OutputPathError(
+            f"cannot write to {what} {path} ({reason}). Choose a {what} in a folder you can "
+            "write to"
+        ) from e
+    finally:
+        for folder in reversed(created):
+            try:
+                folder.rmdir()
+            except OSError:
+                pass
+    return path
+
+
+def check_output_file(path: str | Path, what: str = "--out") -> Path:
+    """Check that the file ``path`` can be written (its folder by :func:`check_output_dir`)."""
+    path = Path(path).expanduser()
+    if path.is_dir():
+        raise OutputPathError(
+            f"{what} {path} is a folder; name a file in it, e.g. {path / 'matches.png'}"
+        )
+    check_output_dir(path.parent if str(path.parent) else Path("."), what=f"the folder of {what}")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise OutputPathError(f"{what} {path} exists and is read-only. Choose another {what}")
+    return path
+
+
+def write_failure(e: OSError, where: str | Path, resume_hint: str) -> WriteFailed:
+    """A :class:`WriteFailed` for an ``OSError`` met while writing into ``where``.
+
+    ``resume_hint`` is the next step once the cause is fixed (e.g. "rerun the same command: the
+    finished pairs are kept").
+    """
+    target = e.filename or where
+    if e.errno in _DISK_FULL:
+        free = _free_mb(where)
+        return WriteFailed(
+            f"the disk is full ({free} MB free) while writing {target}. Free space, then "
+            f"{resume_hint}"
+        )
+    return WriteFailed(f"cannot write {target} ({_reason(e)}). Fix the cause, then {resume_hint}")
+
+
+def _free_mb(where: str | Path) -> str:
+    try:
+        return f"{shutil.disk_usage(_existing_ancestor(Path(where))).free / 2**20:.0f}"
+    except OSError:
+        return "?"
+
+
+def _reason(e: OSError) -> str:
+    return e.strerror or type(e).__name__
