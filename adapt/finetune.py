@@ -31,15 +31,15 @@ from adapt.data import FrozenFeatures, MatchingPairs, collate, resolve_device
 from adapt.evaluation.evaluate import EvalResult, evaluate_pairs, matcher_fn
 from adapt.evaluation.pose import PoseEstimator
 from adapt.models import MATCHERS, get_matcher
-from adapt.recipe import recipe_schema
+from adapt.recipe import recipe_checks, recipe_schema
 from adapt.training import Trainer
 from synth.cameras import parse_baseline
-from synth.config import ConfigError, merge
+from synth.config import Check, ConfigError, check_values, merge, prefixed
 from synth.dataset import DATASET_INFO, PairDataset
 from synth.gt import KeypointLabeler
 from synth.meshes import MeshError, MeshRecord, load_mesh, scan_meshes
 from synth.outputs import check_output_dir
-from synth.pipeline import DEFAULT_RENDER_CONF, run_render
+from synth.pipeline import DEFAULT_RENDER_CONF, RENDER_CHECKS, run_render
 
 log = logging.getLogger("adapt.finetune")
 
@@ -55,6 +55,20 @@ DATA_DEFAULTS: dict[str, Any] = {
     "val_pairs": {"easy": 3, "hard": 3},  # validation pairs per instance, per baseline
     "cache_dir": "cache",  # renders/ and features/ live here
     "train_keypoints": None,  # train on the top-k of the extracted keypoints (None: all)
+}
+
+
+#: Value checks of the data section (:func:`synth.config.check_values`).
+DATA_CHECKS = {
+    "instances": Check("int", low=1),
+    "val_instances": Check("int", low=0),
+    "seed": Check("int", low=0),
+    "pairs.easy": Check("int", low=0),
+    "pairs.hard": Check("int", low=0),
+    "val_pairs.easy": Check("int", low=0),
+    "val_pairs.hard": Check("int", low=0),
+    "cache_dir": Check("str"),
+    "train_keypoints": Check("int", low=1, optional=True),
 }
 
 
@@ -78,6 +92,18 @@ def finetune_schema() -> dict[str, Any]:
         "matcher": {"__open__": True, "name": "lightglue"},
         "train": {**Trainer.default_conf, "best_metric": "acc_mean", "best_mode": "max"},
         "eval": {"pose": PoseEstimator.default_conf},
+    }
+
+
+def finetune_checks() -> dict[str, Check]:
+    """Value checks of the sections of :func:`finetune_schema` (dotted keys)."""
+    return {
+        **prefixed("data.", DATA_CHECKS),
+        **prefixed("render.", RENDER_CHECKS),
+        "features.extractor.max_keypoints": Check("int", low=1, optional=True),
+        "labels.pos_th": Check("float", above=0),
+        "labels.neg_th": Check("float", above=0),
+        **prefixed("train.", Trainer.conf_checks),
     }
 
 
@@ -126,7 +152,8 @@ def select_instances(
             raise FinetuneError(f"--instances must be >= 1, got {n}")
         if n > len(shuffled):
             raise FinetuneError(
-                f"--instances {n} but only {len(shuffled)} meshes are available under --meshes"
+                f"data.instances={n} (--instances) but only {len(shuffled)} loadable meshes are "
+                "available under --meshes"
                 + (f" in category {data['category']!r}" if data["category"] else "")
             )
         train = shuffled[:n]
@@ -138,7 +165,21 @@ def select_instances(
             raise FinetuneError(f"validation ids overlap the training ids: {sorted(clash)[:5]}")
     else:
         rest = [r for r in shuffled if r.mesh_id not in train_set]
-        val = rest[: int(data["val_instances"])]
+        wanted = int(data["val_instances"])
+        val = rest[:wanted]
+        if wanted and not val:
+            raise FinetuneError(
+                f"data.instances={len(train)} uses all {len(shuffled)} available meshes, so none "
+                f"is left for validation (data.val_instances={wanted}). Lower data.instances "
+                "(--instances), add meshes, or set data.val_instances=0 to train without "
+                "validation"
+            )
+        if len(val) < wanted:
+            log.warning("only %d of data.val_instances=%d validation objects are left after "
+                        "the %d training objects", len(val), wanted, len(train))  # fmt: skip
+    if not val:
+        log.warning("no validation objects (data.val_instances=0): the 'best' checkpoint is "
+                    "chosen by training loss")  # fmt: skip
     return train, val
 
 
@@ -223,7 +264,7 @@ class FinetuneJob:
         resume: bool = False,
         progress: bool = True,
     ):
-        self.conf = conf = merge(recipe_schema(), conf)
+        self.conf = conf = check_values(merge(recipe_schema(), conf), recipe_checks())
         self.meshes, self.out = Path(meshes), Path(out)
         self.resume, self.progress = resume, progress
         data = conf["data"]

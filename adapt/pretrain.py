@@ -52,7 +52,15 @@ from adapt.models import MATCHERS, get_matcher
 from adapt.training import Trainer, load_weights, read_card, save_weights
 from adapt.training.engine import derive_seed
 from adapt.weights import sha256_file
-from synth.config import ConfigError, deep_update, load_recipe, merge, parse_overrides
+from synth.config import (
+    ConfigError,
+    check_values,
+    deep_update,
+    load_recipe,
+    merge,
+    parse_overrides,
+    prefixed,
+)
 from synth.gt import KeypointLabeler
 from synth.outputs import check_output_dir
 
@@ -103,7 +111,8 @@ def build_pretrain_config(recipe: str | None, overrides: list[str] | None = None
     """Defaults < recipe < ``key=value`` overrides, checked against :func:`pretrain_schema`."""
     conf = load_recipe(recipe) if recipe else {}
     conf = deep_update(conf, parse_overrides(overrides or []))
-    return merge(pretrain_schema(), conf)
+    checks = prefixed("train.", Trainer.conf_checks)
+    return check_values(merge(pretrain_schema(), conf), checks)
 
 
 def select_matcher(conf: dict[str, Any], name: str | None) -> dict[str, Any]:

@@ -7,7 +7,7 @@ section is reported with the valid keys, whichever command reads the file.
 
 from __future__ import annotations
 
-from synth.config import deep_update, load_recipe, merge, parse_overrides
+from synth.config import Check, check_values, deep_update, load_recipe, merge, parse_overrides
 
 
 def recipe_schema() -> dict:
@@ -19,8 +19,18 @@ def recipe_schema() -> dict:
     return eval_schema()
 
 
+def recipe_checks() -> dict[str, Check]:
+    """The value checks of every section (type, range, choices per dotted key), declared beside
+    each section's defaults: :func:`adapt.finetune.finetune_checks` and
+    :func:`adapt.evaluation.run.eval_checks`."""
+    from adapt.evaluation.run import eval_checks
+
+    return eval_checks()
+
+
 def build_config(recipe: str | None, overrides: list[str] | None = None) -> dict:
-    """Defaults < recipe file < ``key=value`` overrides, checked against :func:`recipe_schema`."""
+    """Defaults < recipe file < ``key=value`` overrides, checked against :func:`recipe_schema`
+    (keys) and :func:`recipe_checks` (values)."""
     conf = load_recipe(recipe) if recipe else {}
     conf = deep_update(conf, parse_overrides(overrides or []))
-    return merge(recipe_schema(), conf)
+    return check_values(merge(recipe_schema(), conf), recipe_checks())

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from synth.config import merge
+from synth.config import Check, merge
 
 #: Relative rotation ranges (degrees) of the GSO-Easy and GSO-Hard benchmark splits.
 BASELINES: dict[str, tuple[float, float]] = {"easy": (15.0, 45.0), "hard": (60.0, 90.0)}
@@ -211,6 +211,15 @@ class CameraSampler:
         "roll_deg": 20.0,  # max random roll of view 0 about its optical axis
         "scale_jitter": 0.1,  # view 1 distance multiplied by a factor in [1-j, 1+j]
         "max_tries": 100,
+    }
+    #: Value checks of the scalar keys (:func:`synth.config.check_values`).
+    conf_checks = {
+        "width": Check("int", low=8),
+        "height": Check("int", low=8),
+        "fov_deg": Check("float", above=0, below=180),
+        "roll_deg": Check("float", low=0, high=180),
+        "scale_jitter": Check("float", low=0, below=1),
+        "max_tries": Check("int", low=1),
     }
 
     def __init__(self, conf: dict | None = None):

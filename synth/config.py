@@ -9,7 +9,9 @@ lists the valid keys instead of a silently ignored setting.
 from __future__ import annotations
 
 import copy
+import json
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -160,3 +162,114 @@ def load_recipe(name_or_path: str | Path) -> dict:
 
 def to_yaml(conf: Mapping[str, Any]) -> str:
     return yaml.safe_dump(dict(conf), sort_keys=False)
+
+
+# ----------------------------------------------------------------------------- value checks
+@dataclass(frozen=True)
+class Check:
+    """The values one config key allows, declared beside the ``default_conf`` that holds it.
+
+    ``kind``: ``"int"`` (an integral number; ``2.5`` and ``"abc"`` are refused), ``"float"``
+    (any number, or a string that reads as one: YAML reads ``1e-4`` as a string), ``"bool"``
+    or ``"str"``. ``low``/``high``: inclusive bounds; ``above``: an exclusive lower bound;
+    ``choices``: the allowed values; ``optional``: ``None`` is allowed too.
+    """
+
+    kind: str
+    low: float | None = None
+    high: float | None = None
+    above: float | None = None
+    below: float | None = None
+    choices: tuple | None = None
+    optional: bool = False
+
+    def describe(self) -> str:
+        if self.choices is not None:
+            text = "one of " + ", ".join(str(c) for c in self.choices)
+        else:
+            text = {"int": "an integer", "float": "a number", "bool": "true or false",
+                    "str": "a string"}[self.kind]  # fmt: skip
+            bounds = [
+                f">= {self.low:g}" if self.low is not None else "",
+                f"> {self.above:g}" if self.above is not None else "",
+                f"<= {self.high:g}" if self.high is not None else "",
+                f"< {self.below:g}" if self.below is not None else "",
+            ]
+            if any(bounds):
+                text += " " + " and ".join(b for b in bounds if b)
+        return text + (" (or null)" if self.optional else "")
+
+    def coerce(self, value: Any) -> Any:
+        """``value`` in its canonical type (``2.0`` -> ``2`` for an int); ValueError if it is
+        not allowed."""
+        if value is None:
+            if self.optional:
+                return None
+            raise ValueError
+        if self.kind == "int":
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError
+            value = int(value)
+        elif self.kind == "float":
+            if isinstance(value, bool):
+                raise ValueError
+            value = float(value)  # a string that is no number raises ValueError here
+            if value != value:  # NaN passes no bound
+                raise ValueError
+        elif self.kind == "bool" and not isinstance(value, bool):
+            raise ValueError
+        elif self.kind == "str" and not isinstance(value, str):
+            raise ValueError
+        if self.choices is not None and value not in self.choices:
+            raise ValueError
+        if (
+            (self.low is not None and value < self.low)
+            or (self.high is not None and value > self.high)
+            or (self.above is not None and not value > self.above)
+            or (self.below is not None and not value < self.below)
+        ):
+            raise ValueError
+        return value
+
+
+def prefixed(prefix: str, checks: Mapping[str, Check]) -> dict[str, Check]:
+    """``checks`` of a sub-section, keyed by their dotted path below ``prefix``."""
+    return {f"{prefix}{k}": c for k, c in checks.items()}
+
+
+def check_values(conf: Mapping[str, Any], checks: Mapping[str, Check], where: str = "") -> dict:
+    """``conf`` with every value that ``checks`` names checked (and numbers coerced).
+
+    Run once when a command has built its config, before any rendering or feature work.
+    Keys absent from ``conf`` (a section replaced by another component's) are not checked.
+
+    Raises:
+        ConfigError: naming the key, the value and what is allowed.
+    """
+    out = copy.deepcopy(dict(conf))
+    for key, check in checks.items():
+        node: Any = out
+        parts = key.split(".")
+        for p in parts[:-1]:
+            node = node.get(p) if isinstance(node, Mapping) else None
+        if not isinstance(node, dict) or parts[-1] not in node:
+            continue
+        value = node[parts[-1]]
+        try:
+            node[parts[-1]] = check.coerce(value)
+        except (TypeError, ValueError):
+            raise ConfigError(
+                f"{where}{key}={_shown(value)} is not allowed: it must be {check.describe()}. "
+                f"Fix: set {where}{key} in the recipe or as {where}{key}=VALUE on the command line"
+            ) from None
+    return out
+
+
+def _shown(value: Any) -> str:
+    if value is None or isinstance(value, bool):
+        return {None: "null", True: "true", False: "false"}[value]
+    if isinstance(value, (str, int, float)):
+        return str(value)
+    return json.dumps(value)

@@ -21,7 +21,7 @@ import numpy as np
 
 from synth import dataset as ds
 from synth.cameras import CameraPair, CameraSampler, parse_baseline
-from synth.config import merge
+from synth.config import Check, check_values, merge, prefixed
 from synth.gt import correspondence_field
 from synth.meshes import LoadedMesh, MeshError, MeshRecord, load_mesh, scan_meshes
 from synth.outputs import check_output_dir, write_failure
@@ -50,9 +50,24 @@ DEFAULT_RENDER_CONF = {
 }
 
 
+#: Value checks of the render section (keys relative to it).
+RENDER_CHECKS = {
+    "pairs_per_mesh": Check("int", low=1),
+    "seed": Check("int", low=0),
+    "min_correspondences": Check("int", low=0),
+    "max_attempts": Check("int", low=1),
+    "platform": Check("str", choices=("osmesa", "egl")),
+    "categories_csv": Check("str", optional=True),
+    **prefixed("camera.", CameraSampler.conf_checks),
+    **prefixed("lighting.", LightingSampler.conf_checks),
+    **prefixed("background.", BackgroundSampler.conf_checks),
+}
+
+
 def normalise_render_conf(conf: dict | None) -> dict:
-    """Merge with the defaults and turn ``camera.baseline`` presets into an explicit range."""
-    conf = merge(DEFAULT_RENDER_CONF, conf)
+    """Merge with the defaults, check the values (:data:`RENDER_CHECKS`) and turn
+    ``camera.baseline`` presets into an explicit range."""
+    conf = check_values(merge(DEFAULT_RENDER_CONF, conf), RENDER_CHECKS, where="render.")
     conf["camera"]["baseline"] = list(parse_baseline(conf["camera"]["baseline"]))
     if conf["pairs_per_mesh"] < 1:
         raise RenderJobError(f"pairs_per_mesh must be >= 1, got {conf['pairs_per_mesh']}")

@@ -38,7 +38,7 @@ import numpy as np
 import trimesh
 
 from synth.cameras import Camera, invert_pose
-from synth.config import merge
+from synth.config import Check, merge
 
 GL_PLATFORMS = ("osmesa", "egl")
 
@@ -173,6 +173,12 @@ class LightingSampler:
         "cone_deg": 60.0,  # lights travel within this angle of the viewing direction
         "color_temp_jitter": 0.15,  # warm/cool tint: red *= 1+t, blue *= 1-t, t in [-j, j]
         "point_distance": [1.5, 3.0],  # point light distance from the camera, scene units
+    }
+    #: Value checks of the scalar keys (:func:`synth.config.check_values`).
+    conf_checks = {
+        "point_light_prob": Check("float", low=0, high=1),
+        "cone_deg": Check("float", low=0, high=180),
+        "color_temp_jitter": Check("float", low=0, below=1),
     }
 
     def __init__(self, conf: dict | None = None):
@@ -558,6 +564,7 @@ class BackgroundSampler:
 
     default_conf = {"kind": "black", "image_dir": None}
     KINDS = ("black", "white", "noise", "images")
+    conf_checks = {"kind": Check("str", choices=KINDS), "image_dir": Check("str", optional=True)}
 
     def __init__(self, conf: dict | None = None):
         self.conf = merge(self.default_conf, conf)

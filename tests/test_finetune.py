@@ -118,7 +118,7 @@ def test_more_instances_than_meshes(meshes, tmp_path, capsys):
     rc, err = run_cli(
         ["--meshes", str(meshes), "--out", str(tmp_path / "o"), "--instances", "7"], capsys
     )
-    assert rc == 2 and "only 3 meshes" in err
+    assert rc == 2 and "only 3 loadable meshes" in err
 
 
 def test_all_meshes_fail_to_load(tmp_path, capsys):

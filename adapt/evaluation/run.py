@@ -37,7 +37,16 @@ import numpy as np
 
 from adapt.evaluation.evaluate import THRESHOLDS, EvalResult, MatchFn, evaluate_pairs
 from adapt.evaluation.pose import PoseEstimator
-from synth.config import ConfigError, deep_update, load_recipe, merge, parse_overrides
+from synth.config import (
+    Check,
+    ConfigError,
+    check_values,
+    deep_update,
+    load_recipe,
+    merge,
+    parse_overrides,
+    prefixed,
+)
 from synth.outputs import check_output_dir
 
 log = logging.getLogger("adapt.eval")
@@ -63,6 +72,15 @@ EVAL_DEFAULTS: dict[str, Any] = {
     "pose": PoseEstimator.default_conf,
 }
 
+#: Value checks of the eval section (:func:`synth.config.check_values`).
+EVAL_CHECKS = {
+    "pairs_per_object": Check("int", low=1),
+    "seed_offset": Check("int", low=0),
+    "mnn_ratio": Check("float", above=0, high=1, optional=True),
+    "which": Check("str", choices=("best", "last")),
+    "max_keypoints": Check("int", low=1, optional=True),
+}
+
 RESULTS_FORMAT = "omniglue-adapt-eval"
 RESULTS_VERSION = 1
 
@@ -84,11 +102,19 @@ def eval_schema() -> dict[str, Any]:
     return schema
 
 
+def eval_checks() -> dict[str, Check]:
+    """Value checks of :func:`eval_schema`: the fine-tuning sections' and ``eval``'s."""
+    from adapt.finetune import finetune_checks
+
+    return {**finetune_checks(), **prefixed("eval.", EVAL_CHECKS)}
+
+
 def build_eval_config(recipe: str | None, overrides: Sequence[str] | None = None) -> dict:
-    """Defaults < recipe file < ``key=value`` overrides, checked against :func:`eval_schema`."""
+    """Defaults < recipe file < ``key=value`` overrides, checked against :func:`eval_schema`
+    (keys) and :func:`eval_checks` (values)."""
     conf = load_recipe(recipe) if recipe else {}
     conf = deep_update(conf, parse_overrides(list(overrides or [])))
-    return merge(eval_schema(), conf)
+    return check_values(merge(eval_schema(), conf), eval_checks())
 
 
 def finetune_part(conf: dict[str, Any]) -> dict[str, Any]:
@@ -543,7 +569,7 @@ def run_eval(
 ) -> dict[str, Any]:
     """The whole ``adapt eval`` job; writes ``out/results.json`` and returns its content."""
     start = time.time()
-    conf = merge(eval_schema(), conf)
+    conf = check_values(merge(eval_schema(), conf), eval_checks())
     parse_baselines(conf["eval"]["baselines"])  # fail fast on a bad spec
     out = check_output_dir(out, "--out")
     check_output_dir(conf["data"]["cache_dir"], "data.cache_dir")

@@ -46,7 +46,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset, Sampler, get_worker_info
 from tqdm import tqdm
 
-from synth.config import ConfigError, merge
+from synth.config import Check, ConfigError, merge
 
 from . import checkpoint as ckpt
 from . import distributed as dist_utils
@@ -444,6 +444,29 @@ class Trainer:
         "device": "auto",
         "progress": True,
         "ddp": {"find_unused_parameters": False, "timeout_min": 60},
+    }
+    #: Value checks (:func:`synth.config.check_values`), run by the commands before any work.
+    conf_checks = {
+        "steps": Check("int", low=0),
+        "batch_size": Check("int", low=1),
+        "lr": Check("float", above=0),
+        "weight_decay": Check("float", low=0),
+        "lr_schedule.type": Check("str", choices=("exp", "constant")),
+        "lr_schedule.decay": Check("float", above=0, high=1),
+        "lr_schedule.start": Check("int", low=0),
+        "lr_schedule.warmup": Check("int", low=0),
+        "grad_clip": Check("float", low=0),
+        "amp": Check("str", choices=("auto", "off", "bf16", "fp16")),
+        "val_every": Check("int", low=0),
+        "log_every": Check("int", low=0),
+        "checkpoint_every": Check("int", low=0),
+        "num_workers": Check("int", low=0),
+        "seed": Check("int", low=0),
+        "max_bad_steps": Check("int", low=0),
+        "best_mode": Check("str", choices=("min", "max")),
+        "best_tolerance": Check("float", low=0),
+        "l2sp": Check("float", low=0),
+        "progress": Check("bool"),
     }
 
     def __init__(
