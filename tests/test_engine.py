@@ -456,10 +456,11 @@ def test_best_and_last_selection_and_card(tmp_path):
     assert card["best"]["step"] == 4 and card["last_val"]["score"] == 2.0
     assert card["trainer_conf"]["best_metric"] == "score" and "commit" in card["git"]
     assert card["time"]["elapsed_s"] >= 0
-    # only the files of the current checkpoint remain
+    # only the files of the current checkpoint and of the previous one (the fallback) remain
     ptr = ckpt.read_pointer(tmp_path)
     kept = sorted(p.relative_to(tmp_path).as_posix() for p in (tmp_path / "checkpoints").iterdir())
-    assert kept == sorted([ptr["last"], ptr["state"], ptr["best"]])
+    prev = ptr["previous"]
+    assert kept == sorted({ptr["last"], ptr["state"], ptr["best"], prev["last"], prev["state"]})
     rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [r.get("val/score") for r in rows if "val/score" in r] == [3.0, 1.0, 2.0]
     header = (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")

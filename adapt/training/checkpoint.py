@@ -30,7 +30,9 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
 import os
+import pickle
 import shutil
 import subprocess
 from collections.abc import Callable, Mapping
@@ -40,6 +42,8 @@ from typing import Any
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
+
+log = logging.getLogger(__name__)
 
 POINTER = "checkpoint.json"
 SUBDIR = "checkpoints"
@@ -209,23 +213,33 @@ def save_checkpoint(
     """
     out_dir = Path(out_dir)
     ck = out_dir / SUBDIR
-    ck.mkdir(parents=True, exist_ok=True)
     prev = read_pointer(out_dir)
     tag = os.urandom(3).hex()
     stem = f"{step:08d}-{tag}"
 
     last = ck / f"last-{stem}.safetensors"
-    save_weights(last, model_state, {"step": step, "format": "pt"}, sync_dir=False)
-    if best_improved:
-        best: Path | None = ck / f"best-{stem}.safetensors"
-        _link_or_copy(last, best, sync_dir=False)
-    elif prev is not None and prev.get("best"):
-        best = out_dir / prev["best"]
-    else:
-        best = None
     state = ck / f"state-{stem}.pt"
-    atomic_torch_save(state, trainer_state, sync_dir=False)
-    fsync_dir(ck)
+    try:
+        ck.mkdir(parents=True, exist_ok=True)
+        save_weights(last, model_state, {"step": step, "format": "pt"}, sync_dir=False)
+        if best_improved:
+            best: Path | None = ck / f"best-{stem}.safetensors"
+            _link_or_copy(last, best, sync_dir=False)
+        elif prev is not None and prev.get("best"):
+            best = out_dir / prev["best"]
+        else:
+            best = None
+        atomic_torch_save(state, trainer_state, sync_dir=False)
+        fsync_dir(ck)
+    except (OSError, RuntimeError) as e:  # torch.save reports a full disk as "unexpected pos"
+        for f in (last, state, ck / f"best-{stem}.safetensors"):
+            f.unlink(missing_ok=True)
+        free = shutil.disk_usage(out_dir).free / 2**20 if out_dir.is_dir() else float("nan")
+        kept = f"the checkpoint of step {prev['step']} is intact" if prev else "none was kept"
+        raise CheckpointError(
+            f"cannot write the checkpoint of step {step} into {ck} ({e}; {free:.0f} MB free, "
+            f"is the disk full?); {kept}. Free space, then rerun with --resume"
+        ) from e
 
     pointer = {
         "format": FORMAT,
@@ -235,6 +249,10 @@ def save_checkpoint(
         "best": best.relative_to(out_dir).as_posix() if best is not None else None,
         **(extra or {}),
     }
+    if prev is not None:
+        # The previous checkpoint stays until this one has been read back by a resume: if
+        # this one turns out unreadable, --resume falls back to it.
+        pointer["previous"] = {k: prev[k] for k in ("step", "last", "state")}
     atomic_write_json(out_dir / POINTER, pointer)  # <- commit point
 
     refresh_views(out_dir, pointer)
@@ -275,6 +293,8 @@ def prune(out_dir: str | Path, pointer: dict | None = None) -> None:
     out_dir = Path(out_dir)
     pointer = read_pointer(out_dir) if pointer is None else pointer
     keep = {pointer[k] for k in ("last", "state", "best") if pointer and pointer.get(k)}
+    previous = (pointer or {}).get("previous") or {}
+    keep |= {previous[k] for k in ("last", "state") if previous.get(k)}
     ck = out_dir / SUBDIR
     if ck.is_dir():
         for f in ck.iterdir():
@@ -288,11 +308,39 @@ def prune(out_dir: str | Path, pointer: dict | None = None) -> None:
 def load_checkpoint(
     out_dir: str | Path, map_location: str | torch.device = "cpu"
 ) -> tuple[dict, dict[str, torch.Tensor], dict] | None:
-    """``(pointer, model_state, trainer_state)`` of the latest complete checkpoint, or None."""
+    """``(pointer, model_state, trainer_state)`` of the latest complete checkpoint, or None.
+
+    When the latest checkpoint's files are unreadable (damaged on disk), the previous one that
+    the pointer keeps is loaded instead, with a warning.
+    """
     out_dir = Path(out_dir)
     ptr = read_pointer(out_dir)
     if ptr is None:
         return None
+    try:
+        return _load_pointed(out_dir, ptr, map_location)
+    except CheckpointError as e:
+        previous = ptr.get("previous")
+        if not previous:
+            raise CheckpointError(
+                f"{e}. No earlier checkpoint is kept: start again into a new --out (or remove "
+                f"{out_dir}) without --resume"
+            ) from e
+        try:
+            loaded = _load_pointed(out_dir, {**ptr, **previous}, map_location)
+        except CheckpointError as e2:
+            raise CheckpointError(
+                f"{e}; the previous one is unreadable too ({e2}). Start again into a new --out "
+                "without --resume"
+            ) from e2
+        log.warning("%s; resuming from the previous checkpoint (step %s) instead", e,
+                    previous["step"])  # fmt: skip
+        return loaded
+
+
+def _load_pointed(
+    out_dir: Path, ptr: dict, map_location: str | torch.device
+) -> tuple[dict, dict[str, torch.Tensor], dict]:
     files = {k: out_dir / ptr[k] for k in ("last", "state")}
     missing = [str(p) for p in files.values() if not p.is_file()]
     if missing:
@@ -303,7 +351,7 @@ def load_checkpoint(
     try:
         model_state = load_file(str(files["last"]))
         state = torch.load(files["state"], map_location=map_location, weights_only=True)
-    except (SafetensorError, RuntimeError, OSError, EOFError) as e:
+    except (SafetensorError, RuntimeError, OSError, EOFError, pickle.UnpicklingError) as e:
         raise CheckpointError(
             f"checkpoint at step {ptr['step']} in {out_dir} is unreadable: {e}"
         ) from e
