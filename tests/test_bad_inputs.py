@@ -1,0 +1,303 @@
+"""Bad inputs of every kind (meshes, settings, paths, images, resources): each gets a named
+error with its exit code (2 bad input, 1 failed run), the message names the object, key or file
+and the fix, and the rest of a batch still runs. Every case builds its input in tmp_path."""
+
+from __future__ import annotations
+
+import errno
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from adapt.checkpoints import MatchingPipeline, resize_long_side, to_original_pixels
+from adapt.cli import main
+from adapt.training import checkpoint as ckpt
+from synth import dataset as ds
+from synth.outputs import OutputPathError, check_output_dir
+from synth.procedural import write_demo_meshes
+
+#: A render of 1 small pair per object: ~0.2 s per pair on a CPU.
+TINY_RENDER = ["--pairs-per-mesh", "1", "--quiet", "render.camera.width=64",
+               "render.camera.height=48", "render.min_correspondences=50"]  # fmt: skip
+
+
+@pytest.fixture()
+def two_meshes(tmp_path) -> Path:
+    """A box (good) and a sphere; tests break one of them."""
+    root = tmp_path / "meshes"
+    write_demo_meshes(root, n=2, seed=0)
+    return root
+
+
+def truncate(path: Path, size: int) -> None:
+    path.write_bytes(path.read_bytes()[:size])
+
+
+def render(meshes: Path, out: Path, *extra: str) -> int:
+    return main(["render", "--meshes", str(meshes), "--out", str(out), *TINY_RENDER, *extra])
+
+
+# ----------------------------------------------------------------------------- meshes
+def test_truncated_texture_skips_that_object_and_renders_the_rest(two_meshes, tmp_path, capsys):
+    truncate(two_meshes / "box" / "box_000" / "texture.png", 3000)
+    assert render(two_meshes, tmp_path / "pairs") == 0
+    out = capsys.readouterr().out
+    assert "1 rendered" in out and "skipped objects (1)" in out
+    assert "box/box_000" in out and "texture.png" in out and "truncated" in out
+    assert "Fix:" in out
+
+
+def test_truncated_texture_is_skipped_by_finetune_and_eval_checks(two_meshes):
+    from adapt.finetune import check_loadable
+    from synth.meshes import scan_meshes
+
+    truncate(two_meshes / "box" / "box_000" / "texture.png", 3000)
+    ok, errors = check_loadable(scan_meshes(two_meshes))
+    assert [r.mesh_id for r in ok] == ["sphere/sphere_001"]
+    assert "texture.png" in errors["box/box_000"]
+
+
+def test_dangling_mesh_link_is_listed_not_silently_dropped(two_meshes, tmp_path, capsys):
+    (two_meshes / "gone").mkdir()
+    (two_meshes / "gone" / "model.obj").symlink_to(tmp_path / "nowhere.obj")
+    assert render(two_meshes, tmp_path / "pairs") == 0
+    out = capsys.readouterr().out
+    assert "gone" in out and "symbolic link" in out and "2 rendered" in out
+
+
+def test_meshes_given_a_file_says_so(two_meshes, tmp_path, capsys):
+    mesh = two_meshes / "box" / "box_000" / "model.obj"
+    assert render(mesh, tmp_path / "pairs") == 2
+    err = capsys.readouterr().err
+    assert err.startswith("adapt render: error: --meshes") and "is a file" in err
+    assert str(mesh.parent) in err
+
+
+# ----------------------------------------------------------------------------- settings
+FINETUNE_BAD = [
+    ("train.steps=abc", "train.steps", "an integer"),
+    ("train.steps=2.5", "train.steps", "an integer"),
+    ("train.lr=-1", "train.lr", "> 0"),
+    ("data.val_instances=-1", "data.val_instances", ">= 0"),
+    ("render.camera.width=0", "render.camera.width", ">= 8"),
+    ("train.amp=maybe", "train.amp", "one of auto, off"),
+]
+
+
+@pytest.mark.parametrize("override,key,allowed", FINETUNE_BAD)
+def test_bad_setting_fails_before_any_work(two_meshes, tmp_path, capsys, override, key, allowed):
+    out = tmp_path / "ckpt"
+    rc = main(["finetune", "--quiet", "--meshes", str(two_meshes), "--out", str(out),
+               f"data.cache_dir={tmp_path / 'cache'}", override])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("adapt finetune: error: ")
+    assert f"{key}=" in err and allowed in err and "Fix:" in err
+    assert not out.exists() and not (tmp_path / "cache").exists()
+
+
+def test_bad_setting_of_render_and_eval_is_the_same_error(two_meshes, tmp_path, capsys):
+    assert render(two_meshes, tmp_path / "p", "render.camera.fov_deg=0") == 2
+    assert "render.camera.fov_deg=0" in capsys.readouterr().err
+    rc = main(["eval", "--meshes", str(two_meshes), "--ckpt", "sift+mnn", "--out",
+               str(tmp_path / "e"), "eval.pairs_per_object=0"])  # fmt: skip
+    assert rc == 2 and "eval.pairs_per_object=0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("workers", ["0", "-2"])
+def test_render_needs_a_worker(two_meshes, tmp_path, capsys, workers):
+    assert render(two_meshes, tmp_path / "p", "--workers", workers) == 2
+    assert f"--workers {workers}" in capsys.readouterr().err
+
+
+def test_all_meshes_for_training_leaves_no_validation(two_meshes, tmp_path, capsys):
+    out = tmp_path / "ckpt"
+    rc = main(["finetune", "--quiet", "--meshes", str(two_meshes), "--out", str(out),
+               "data.instances=2", "data.val_instances=1"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2 and "none is left for validation" in err and "data.val_instances=0" in err
+    assert not out.exists()  # failed early: no empty --out left behind
+
+
+# ----------------------------------------------------------------------------- paths
+def test_render_out_under_a_file_or_equal_to_one(two_meshes, tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert render(two_meshes, blocker / "sub") == 2
+    assert "lies under" in capsys.readouterr().err
+    assert render(two_meshes, blocker) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+
+
+def test_out_in_proc_and_cache_dir_in_proc_name_the_flag(two_meshes, tmp_path, capsys):
+    assert render(two_meshes, Path("/proc/omniglue-adapt-test")) == 2
+    err = capsys.readouterr().err
+    assert "cannot write to --out /proc/omniglue-adapt-test" in err and "Errno" not in err
+    rc = main(["finetune", "--quiet", "--meshes", str(two_meshes), "--out", str(tmp_path / "o"),
+               "data.cache_dir=/proc/x"])  # fmt: skip
+    assert rc == 2 and "cannot write to data.cache_dir /proc/x" in capsys.readouterr().err
+
+
+def test_match_checks_its_out_before_matching(tmp_path, capsys):
+    img = tmp_path / "a.png"
+    cv2.imwrite(str(img), np.zeros((64, 64, 3), np.uint8))
+    # the checkpoint does not exist: the --out check must come first
+    rc = main(["match", str(img), str(img), "--ckpt", str(tmp_path / "none"),
+               "--out", "/proc/m.png"])  # fmt: skip
+    assert rc == 2 and "--out" in capsys.readouterr().err
+
+
+def test_output_check_leaves_nothing_behind(tmp_path):
+    check_output_dir(tmp_path / "a" / "b" / "c")
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(OutputPathError, match="data.cache_dir"):
+        check_output_dir("/proc/nope/deeper", "data.cache_dir")
+
+
+def test_full_disk_during_render_is_a_named_run_failure(two_meshes, tmp_path, capsys, monkeypatch):
+    def full(path, data):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(ds, "atomic_write_bytes", full)
+    assert render(two_meshes, tmp_path / "p") == 1
+    err = capsys.readouterr().err
+    assert err.startswith("adapt render: error: the disk is full") and "rerun" in err
+    assert "Traceback" not in err
+
+
+def test_full_disk_during_a_checkpoint_names_step_and_next_step(tmp_path, monkeypatch):
+    weights = {"w": torch.zeros(2)}
+    ckpt.save_checkpoint(tmp_path, 1, weights, {"step": 1}, True)
+
+    def full(path, obj, sync_dir=True):
+        raise RuntimeError("[enforce fail at inline_container.cc:783] . unexpected pos 64")
+
+    monkeypatch.setattr(ckpt, "atomic_torch_save", full)
+    with pytest.raises(ckpt.CheckpointError) as info:
+        ckpt.save_checkpoint(tmp_path, 2, weights, {"step": 2}, True)
+    msg = str(info.value)
+    assert (
+        "step 2" in msg and "disk full" in msg and "step 1 is intact" in msg and "--resume" in msg
+    )
+    assert ckpt.read_pointer(tmp_path)["step"] == 1
+    assert sorted(p.name for p in (tmp_path / ckpt.SUBDIR).iterdir() if "00000002" in p.name) == []
+
+
+# ----------------------------------------------------------------------------- render state
+def test_failed_render_leaves_nothing_that_blocks_a_corrected_rerun(two_meshes, tmp_path, capsys):
+    out = tmp_path / "p"
+    # every pair fails (needs more overlap than a 64x48 image has): nothing is finished
+    assert render(two_meshes, out, "render.min_correspondences=100000") == 1
+    assert not (out / ds.DATASET_INFO).exists()
+    capsys.readouterr()
+    assert render(two_meshes, out) == 0
+    assert "2 rendered" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("damage", ["truncate_image0", "remove_depth1"])
+def test_damaged_finished_pair_is_rendered_again(two_meshes, tmp_path, capsys, damage):
+    out = tmp_path / "p"
+    assert render(two_meshes, out) == 0
+    pair = ds.pair_dir(out, ds.pair_id("box/box_000", 0))
+    before = (pair / "image0.png").read_bytes()
+    if damage == "truncate_image0":
+        truncate(pair / "image0.png", 100)
+    else:
+        (pair / "depth1.npz").unlink()
+    capsys.readouterr()
+    assert render(two_meshes, out) == 0
+    assert "1 rendered, 1 already on disk" in capsys.readouterr().out
+    assert (pair / "image0.png").read_bytes() == before and (pair / "depth1.npz").is_file()
+
+
+# ----------------------------------------------------------------------------- checkpoints
+def test_resume_falls_back_to_the_previous_checkpoint(tmp_path):
+    weights = {"w": torch.zeros(2)}
+    ckpt.save_checkpoint(tmp_path, 1, weights, {"step": 1}, True)
+    ptr = ckpt.save_checkpoint(tmp_path, 2, {"w": torch.ones(2)}, {"step": 2}, True)
+    truncate(tmp_path / ptr["last"], 10)
+    loaded_ptr, model_state, state = ckpt.load_checkpoint(tmp_path)
+    assert state["step"] == 1 and loaded_ptr["step"] == 1
+    assert torch.equal(model_state["w"], torch.zeros(2))
+
+
+def test_unreadable_only_checkpoint_says_what_to_do(tmp_path):
+    ptr = ckpt.save_checkpoint(tmp_path, 1, {"w": torch.zeros(2)}, {"step": 1}, True)
+    truncate(tmp_path / ptr["state"], 10)
+    with pytest.raises(ckpt.CheckpointError, match="new --out"):
+        ckpt.load_checkpoint(tmp_path)
+
+
+# ----------------------------------------------------------------------------- images
+class _GridFeatures:
+    """Stands in for FrozenFeatures: keypoints on a fixed grid of the image it gets."""
+
+    def __init__(self):
+        self.sizes: list[tuple[int, int]] = []
+
+    def __call__(self, image: np.ndarray) -> dict[str, torch.Tensor]:
+        h, w = image.shape[:2]
+        self.sizes.append((w, h))
+        kpts = torch.tensor([[0.0, 0.0], [w - 1.0, h - 1.0], [w / 2, h / 4]])
+        return {"keypoints": kpts, "keypoint_scores": torch.ones(3),
+                "descriptors": torch.eye(3), "mask": torch.ones(3, dtype=torch.bool)}  # fmt: skip
+
+
+class _Identity(torch.nn.Module):
+    def forward(self, batch):
+        n = batch["keypoints0"].shape[1]
+        return {"matches0": torch.arange(n)[None], "matching_scores0": torch.ones(1, n)}
+
+
+def test_match_resizes_large_images_and_maps_keypoints_back():
+    features = _GridFeatures()
+    pipe = MatchingPipeline(features, _Identity(), {}, torch.device("cpu"))
+    big, small = np.zeros((3000, 4000, 3), np.uint8), np.zeros((480, 640, 3), np.uint8)
+    res = pipe.match(big, small, long_side=800)
+    assert features.sizes == [(800, 600), (640, 480)]  # the photo was shrunk, the view not
+    # image corners map to image corners of the original (pixel centres at integers)
+    np.testing.assert_allclose(res["keypoints0"][0], [2.0, 2.0], atol=1e-4)
+    np.testing.assert_allclose(res["keypoints0"][1], [3997.0, 2997.0], atol=1e-3)
+    np.testing.assert_allclose(res["keypoints1"][1], [639.0, 479.0])
+
+
+def test_resize_round_trip_of_pixel_centres():
+    img, scale = resize_long_side(np.zeros((1500, 2000, 3), np.uint8), 500)
+    assert img.shape[:2] == (375, 500) and scale == (0.25, 0.25)
+    # pixel 0 of the small image covers original pixels 0..3, whose centre is 1.5
+    np.testing.assert_allclose(to_original_pixels(np.array([[0.0, 0.0]]), scale), [[1.5, 1.5]])
+    assert resize_long_side(img, 0)[0] is img and resize_long_side(img, 900)[0] is img
+
+
+def test_tiny_image_warns(tmp_path, capsys):
+    img = tmp_path / "dot.png"
+    cv2.imwrite(str(img), np.zeros((1, 1, 3), np.uint8))
+    main(["match", str(img), str(img), "--ckpt", str(tmp_path / "none"),
+          "--out", str(tmp_path / "m.png")])  # fmt: skip
+    assert "warning: image0" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- error style
+def test_unexpected_errors_are_one_line_and_debug_shows_the_traceback(monkeypatch, capsys):
+    import adapt.cli as cli
+
+    def boom(args):
+        raise KeyError("surprise")
+
+    parser = cli.build_parser
+
+    def patched():
+        p = parser()
+        p._subparsers._group_actions[0].choices["weights"].set_defaults(func=boom)
+        return p
+
+    monkeypatch.setattr(cli, "build_parser", patched)
+    assert cli.main(["weights"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("adapt weights: error: unexpected KeyError") and "--debug" in err
+    with pytest.raises(KeyError):
+        cli.main(["weights", "--debug"])
+    with pytest.raises(KeyError):
+        cli.main(["--debug", "weights"])
