@@ -34,11 +34,13 @@ def _existing_ancestor(path: Path) -> Path:
     return p
 
 
-def check_output_dir(path: str | Path, what: str = "--out") -> Path:
+def check_output_dir(path: str | Path, what: str = "--out", create: bool = False) -> Path:
     """Check that ``path`` is, or can be created as, a writable folder; create nothing.
 
     The folders that a test write needs are created and removed again, so a command that fails
-    later on another check leaves no empty output folder behind.
+    later on another check leaves no empty output folder behind. ``create=True`` keeps them,
+    for a caller that writes into the folder next: two such processes starting at once (shards
+    of one render) then cannot remove the folder under each other's test write.
 
     Raises:
         OutputPathError: naming ``what`` (the flag or key), the path, the reason and a fix.
@@ -75,7 +77,7 @@ def check_output_dir(path: str | Path, what: str = "--out") -> Path:
             "write to"
         ) from e
     finally:
-        for folder in reversed(created):
+        for folder in reversed(created if not create else []):
             try:
                 folder.rmdir()
             except OSError:

@@ -325,7 +325,7 @@ def run_render(
             f"no meshes (OBJ, GLB/GLTF, PLY) found under {meshes}; see docs/dataset-format.md "
             "for the layouts that are recognised"
         )
-    check_output_dir(out)
+    check_output_dir(out, create=True)
     # Refuse a folder of other settings now; dataset.json itself is written with the first
     # finished pair, so a run that renders nothing leaves nothing that claims otherwise.
     ds.check_dataset_info(out, conf)

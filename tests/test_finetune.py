@@ -133,7 +133,7 @@ def test_unwritable_output(meshes, tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("")
     rc, err = run_cli(["--meshes", str(meshes), "--out", str(blocker / "sub")], capsys)
-    assert rc == 2 and "cannot write" in err
+    assert rc == 2 and "--out" in err and "lies under" in err
 
 
 def test_base_of_another_matcher(meshes, tmp_path, capsys):

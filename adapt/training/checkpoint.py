@@ -231,7 +231,7 @@ def save_checkpoint(
             best = None
         atomic_torch_save(state, trainer_state, sync_dir=False)
         fsync_dir(ck)
-    except (OSError, RuntimeError) as e:  # torch.save reports a full disk as "unexpected pos"
+    except (OSError, RuntimeError, SafetensorError) as e:  # torch: "unexpected pos" if full
         for f in (last, state, ck / f"best-{stem}.safetensors"):
             f.unlink(missing_ok=True)
         free = shutil.disk_usage(out_dir).free / 2**20 if out_dir.is_dir() else float("nan")
