@@ -217,7 +217,7 @@ def test_pretrain_run_resume_export_evaluate(image_dir, tmp_path, capsys):
     assert card["data"]["source"] == "homography" and card["data"]["pairs"]["train"] == 4
     assert card["best"]["metric"] == "f1" and "precision" in card["last_val"]
     # a second start without --resume is refused; --resume continues to 6 steps
-    assert main(common + over + ["train.steps=6"]) == 1
+    assert main(common + over + ["train.steps=6"]) == 2
     assert "already holds a run" in capsys.readouterr().err
     export = tmp_path / "base"
     assert main(common + over + ["train.steps=6", "--resume", "--export", str(export)]) == 0
@@ -255,7 +255,7 @@ def test_pretrain_run_resume_export_evaluate(image_dir, tmp_path, capsys):
 
 def test_pretrain_rejects_bad_input(image_dir, tmp_path, capsys):
     base = ["pretrain", "--out", str(tmp_path / "o"), "--quiet"]
-    assert main(base + ["--images", str(tmp_path / "missing")]) == 1
+    assert main(base + ["--images", str(tmp_path / "missing")]) == 2
     assert "is not a folder" in capsys.readouterr().err
     assert main(base + ["--images", str(image_dir), "data.homography.preset=sh999"]) == 2
     assert "sh999" in capsys.readouterr().err
