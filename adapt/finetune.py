@@ -11,8 +11,6 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import time
 from pathlib import Path
@@ -27,21 +25,24 @@ from adapt.checkpoints import (
     default_base,
     load_base,
 )
-from adapt.data import FrozenFeatures, MatchingPairs, collate, resolve_device
+from adapt.data import FrozenFeatures, MatchingPairs, collate, render_sets
+from adapt.device import resolve_device
 from adapt.evaluation.evaluate import EvalResult, evaluate_pairs, matcher_fn
 from adapt.evaluation.pose import PoseEstimator
 from adapt.models import MATCHERS, get_matcher
+from adapt.protocol import Protocol, make_protocol, scored_pairs_spec
 from adapt.recipe import recipe_checks, recipe_schema
 from adapt.training import Trainer
-from synth.cameras import parse_baseline
 from synth.config import Check, ConfigError, check_values, merge, prefixed
-from synth.dataset import DATASET_INFO, PairDataset
 from synth.gt import KeypointLabeler
 from synth.meshes import MeshError, MeshRecord, load_mesh, scan_meshes
 from synth.outputs import check_output_dir
-from synth.pipeline import DEFAULT_RENDER_CONF, RENDER_CHECKS, run_render
+from synth.pipeline import DEFAULT_RENDER_CONF, RENDER_CHECKS
 
 log = logging.getLogger("adapt.finetune")
+
+#: Render seed offset of validation pairs (training 0, test ``eval.seed_offset`` 2000).
+VAL_SEED_OFFSET = 1000
 
 DATA_DEFAULTS: dict[str, Any] = {
     "instances": 10,  # training instances (objects) drawn from --meshes
@@ -196,41 +197,6 @@ def check_loadable(records: list[MeshRecord]) -> tuple[list[MeshRecord], dict[st
 
 
 # ----------------------------------------------------------------------------- rendering
-def render_dir(cache: Path, meshes: Path, render_conf: dict) -> Path:
-    key = json.dumps({"meshes": str(meshes.resolve()), "render": render_conf}, sort_keys=True)
-    return cache / "renders" / hashlib.sha256(key.encode()).hexdigest()[:16]
-
-
-def render_sets(
-    meshes: Path,
-    objects: list[MeshRecord],
-    render: dict,
-    pairs: dict[str, int],
-    cache: Path,
-    progress: bool,
-    seed_offset: int = 0,
-) -> list[PairDataset]:
-    """Render ``pairs[baseline]`` pairs per object for each baseline; one dataset each."""
-    out = []
-    ids = [r.mesh_id for r in objects]
-    for baseline, count in pairs.items():
-        if not count:
-            continue
-        conf = merge(DEFAULT_RENDER_CONF, render)
-        conf["pairs_per_mesh"] = int(count)
-        conf["camera"]["baseline"] = list(parse_baseline(baseline))
-        conf["seed"] = int(conf["seed"]) + seed_offset
-        folder = render_dir(cache, meshes, conf)
-        summary = run_render(meshes, folder, conf, progress=progress, mesh_ids=ids)
-        if summary.failed_pairs:
-            log.warning("%d pairs could not be rendered: %s", len(summary.failed_pairs),
-                        summary.failed_pairs[:3])  # fmt: skip
-        if summary.rendered + summary.reused == 0 and not (folder / DATASET_INFO).is_file():
-            continue  # not one pair of this baseline rendered (the warning above says why)
-        out.append(PairDataset(folder, mesh_ids=ids))
-    return out
-
-
 # ----------------------------------------------------------------------------- validation
 def pose_validation(pairs: MatchingPairs, estimator: PoseEstimator, device, progress: bool):
     """``validate(model)`` for the trainer: pose accuracy on the validation pairs."""
@@ -335,7 +301,7 @@ class FinetuneJob:
             # Other seeds than training, so validation never sees a training view.
             val_sets = render_sets(
                 self.meshes, self.val_objs, conf["render"], data["val_pairs"], cache,
-                self.progress, seed_offset=1000,
+                self.progress, seed_offset=VAL_SEED_OFFSET,
             )  # fmt: skip
         labeler = KeypointLabeler(conf["labels"])
         self.train_pairs = MatchingPairs(
@@ -360,7 +326,21 @@ class FinetuneJob:
             },
             "pairs": {"train": len(self.train_pairs or []), "val": len(self.val_pairs or [])},
             "skipped_meshes": self.skipped,
+            "protocol": self.validation_protocol().to_json(),
         }
+
+    def validation_protocol(self) -> Protocol:
+        """The protocol (:mod:`adapt.protocol`) of the validation that picks ``best``."""
+        conf = self.conf
+        pose = conf["eval"]["pose"]
+        val_set = scored_pairs_spec(
+            conf["render"], list(conf["data"]["val_pairs"]), dict(conf["data"]["val_pairs"]),
+            VAL_SEED_OFFSET,
+        )  # fmt: skip
+        return make_protocol(
+            self.features.conf, self.name, self.model.conf, pose,
+            PoseEstimator(pose).backend_name, conf["labels"], val_set,
+        )  # fmt: skip
 
     def fit(self) -> dict[str, Any]:
         if self.train_pairs is None:
