@@ -25,7 +25,7 @@ from adapt.features import DinoV2, FeatureCache, extract_cached, get_extractor
 from adapt.weights import sha256_file
 from synth.cameras import parse_baseline
 from synth.config import ConfigError, merge
-from synth.dataset import PairDataset, PairRecord, read_depth, read_image
+from synth.dataset import DATASET_INFO, PairDataset, PairRecord, read_depth, read_image
 from synth.gt import KeypointLabeler
 from synth.meshes import MeshRecord
 from synth.pipeline import DEFAULT_RENDER_CONF, render_identity, run_render
@@ -254,5 +254,7 @@ def render_sets(
         if summary.failed_pairs:
             log.warning("%d pairs could not be rendered: %s", len(summary.failed_pairs),
                         summary.failed_pairs[:3])  # fmt: skip
+        if summary.rendered + summary.reused == 0 and not (folder / DATASET_INFO).is_file():
+            continue  # not one pair of this baseline rendered (the warning above says why)
         out.append(PairDataset(folder, mesh_ids=ids))
     return out

@@ -55,9 +55,18 @@ from adapt.models.warm_start import lightglue_state, warm_start_from_lightglue
 from adapt.training import Trainer, load_weights, read_card, save_weights
 from adapt.training.engine import derive_seed
 from adapt.weights import sha256_file
-from synth.config import ConfigError, deep_update, load_recipe, merge, parse_overrides
+from synth.config import (
+    ConfigError,
+    check_values,
+    deep_update,
+    load_recipe,
+    merge,
+    parse_overrides,
+    prefixed,
+)
 from synth.gt import KeypointLabeler
 from synth.meshes import scan_meshes
+from synth.outputs import check_output_dir
 from synth.pipeline import DEFAULT_RENDER_CONF
 from synth.procedural import write_scene_meshes
 
@@ -131,7 +140,8 @@ def build_pretrain_config(recipe: str | None, overrides: list[str] | None = None
     """Defaults < recipe < ``key=value`` overrides, checked against :func:`pretrain_schema`."""
     conf = load_recipe(recipe) if recipe else {}
     conf = deep_update(conf, parse_overrides(overrides or []))
-    return merge(pretrain_schema(), conf)
+    checks = prefixed("train.", Trainer.conf_checks)
+    return check_values(merge(pretrain_schema(), conf), checks)
 
 
 def select_matcher(conf: dict[str, Any], name: str | None) -> dict[str, Any]:
@@ -425,13 +435,7 @@ class PretrainJob:
         self.name = name = mc.pop("name")
         if name not in MATCHERS or name == "lightglue":
             raise ConfigError(f"matcher must be omniglue or superglue, got {name!r}")
-        try:
-            self.out.mkdir(parents=True, exist_ok=True)
-            probe = self.out / ".write-test"
-            probe.write_text("")
-            probe.unlink()
-        except OSError as e:
-            raise PretrainError(f"cannot write to --out {self.out}: {e}") from e
+        check_output_dir(self.out, "--out")
         if not resume and (self.out / "checkpoint.json").exists():
             raise PretrainError(
                 f"{self.out} already holds a run; pass --resume or choose another --out"

@@ -197,7 +197,7 @@ def test_report_rebuilds_from_results_json_alone(swept, tmp_path, capsys):
         assert (alone / name).read_text() == (out / name).read_text(), name
     assert (alone / "gains.png").stat().st_size > 0
     capsys.readouterr()
-    assert main(["report", str(tmp_path / "missing")]) == 1
+    assert main(["report", str(tmp_path / "missing")]) == 2
     assert "adapt sweep" in capsys.readouterr().err
 
 
@@ -269,7 +269,7 @@ def test_train_category_tests_on_every_other_category():
 def test_too_many_instances_fail_before_work(swept, tmp_path, capsys):
     meshes, _, cache = swept
     args = sweep_args(meshes, tmp_path / "r", cache) + ["sweep.instances=[0,5]"]
-    assert main(args) == 1
+    assert main(args) == 2
     assert "training pool has only" in capsys.readouterr().err
 
 
