@@ -33,79 +33,18 @@ from adapt.models import MATCHERS, get_matcher
 from adapt.protocol import Protocol, make_protocol, scored_pairs_spec
 from adapt.recipe import recipe_checks, recipe_schema
 from adapt.training import Trainer
-from synth.config import Check, ConfigError, check_values, merge, prefixed
+from synth.config import ConfigError, check_values, merge
 from synth.gt import KeypointLabeler
 from synth.meshes import MeshError, MeshRecord, load_mesh, scan_meshes
 from synth.outputs import check_output_dir
-from synth.pipeline import DEFAULT_RENDER_CONF, RENDER_CHECKS
 
 log = logging.getLogger("adapt.finetune")
 
 #: Render seed offset of validation pairs (training 0, test ``eval.seed_offset`` 2000).
 VAL_SEED_OFFSET = 1000
 
-DATA_DEFAULTS: dict[str, Any] = {
-    "instances": 10,  # training instances (objects) drawn from --meshes
-    "category": None,  # only objects of this category (train and validation)
-    "train_ids": None,  # explicit training mesh ids (overrides instances/seed)
-    "val_instances": 5,  # held-out validation objects drawn from the rest
-    "val_ids": None,  # explicit validation mesh ids
-    "exclude_ids": None,  # never used (e.g. the test objects of an evaluation)
-    "seed": 0,  # instance selection
-    "pairs": {"easy": 10, "hard": 10},  # training pairs per instance, per baseline
-    "val_pairs": {"easy": 3, "hard": 3},  # validation pairs per instance, per baseline
-    "cache_dir": "cache",  # renders/ and features/ live here
-    "train_keypoints": None,  # train on the top-k of the extracted keypoints (None: all)
-}
-
-
-#: Value checks of the data section (:func:`synth.config.check_values`).
-DATA_CHECKS = {
-    "instances": Check("int", low=1),
-    "val_instances": Check("int", low=0),
-    "seed": Check("int", low=0),
-    "pairs.easy": Check("int", low=0),
-    "pairs.hard": Check("int", low=0),
-    "val_pairs.easy": Check("int", low=0),
-    "val_pairs.hard": Check("int", low=0),
-    "cache_dir": Check("str"),
-    "train_keypoints": Check("int", low=1, optional=True),
-}
-
-
 class FinetuneError(RuntimeError):
     """Bad input detected before any long work."""
-
-
-def finetune_schema() -> dict[str, Any]:
-    return {
-        "data": DATA_DEFAULTS,
-        "render": DEFAULT_RENDER_CONF,
-        # cache_dir None: features go to data.cache_dir/features with the renders.
-        "features": {
-            **FrozenFeatures.default_conf,
-            # open: each extractor / guidance model checks its own keys when it is built
-            "extractor": {"__open__": True, **FrozenFeatures.default_conf["extractor"]},
-            "guidance": {"__open__": True, **FrozenFeatures.default_conf["guidance"]},
-            "cache_dir": None,
-        },
-        "labels": KeypointLabeler.default_conf,
-        "matcher": {"__open__": True, "name": "lightglue"},
-        "train": {**Trainer.default_conf, "best_metric": "acc_mean", "best_mode": "max"},
-        "eval": {"pose": PoseEstimator.default_conf},
-    }
-
-
-def finetune_checks() -> dict[str, Check]:
-    """Value checks of the sections of :func:`finetune_schema` (dotted keys)."""
-    return {
-        **prefixed("data.", DATA_CHECKS),
-        **prefixed("render.", RENDER_CHECKS),
-        "features.extractor.max_keypoints": Check("int", low=1, optional=True),
-        "labels.pos_th": Check("float", above=0),
-        "labels.neg_th": Check("float", above=0),
-        **prefixed("train.", Trainer.conf_checks),
-    }
 
 
 def for_matcher(conf: dict[str, Any], name: str) -> dict[str, Any]:

@@ -1,36 +1,183 @@
-"""The recipe schema: every section a recipe may hold, with its defaults.
+"""The recipe schema: every section a recipe may hold, with its defaults and value checks.
 
-A recipe is one YAML file with a section per stage (``render``, later ``features``, ``matcher``,
-``train``, ``eval``). Commands merge the whole recipe against this schema, so a typo in any
-section is reported with the valid keys, whichever command reads the file.
+A recipe is one YAML file with a section per stage (``data``, ``render``, ``features``,
+``labels``, ``matcher``, ``train``, ``eval``, ``sweep``). Commands merge the whole recipe against
+this schema, so a typo in any section is reported with the valid keys, whichever command reads
+the file, and every value is checked (type, range, choices) before any work starts.
+
+This module assembles the schema from the ``default_conf`` of the components it configures
+(renderer, features, labels, trainer, pose estimator) and holds the defaults of the sections
+that belong to no single component (``data``, ``eval``, ``sweep``), so that ``finetune``,
+``evaluation.run`` and ``sweep`` all import it and it imports none of them.
 """
 
 from __future__ import annotations
 
-from synth.config import Check, check_values, deep_update, load_recipe, merge, parse_overrides
+import copy
+from collections.abc import Sequence
+from typing import Any
+
+from adapt.data import FrozenFeatures
+from adapt.evaluation.pose import PoseEstimator
+from adapt.training import Trainer
+from synth.config import (
+    Check,
+    check_values,
+    deep_update,
+    load_recipe,
+    merge,
+    parse_overrides,
+    prefixed,
+)
+from synth.gt import KeypointLabeler
+from synth.pipeline import DEFAULT_RENDER_CONF, RENDER_CHECKS
+
+DATA_DEFAULTS: dict[str, Any] = {
+    "instances": 10,  # training instances (objects) drawn from --meshes
+    "category": None,  # only objects of this category (train and validation)
+    "train_ids": None,  # explicit training mesh ids (overrides instances/seed)
+    "val_instances": 5,  # held-out validation objects drawn from the rest
+    "val_ids": None,  # explicit validation mesh ids
+    "exclude_ids": None,  # never used (e.g. the test objects of an evaluation)
+    "seed": 0,  # instance selection
+    "pairs": {"easy": 10, "hard": 10},  # training pairs per instance, per baseline
+    "val_pairs": {"easy": 3, "hard": 3},  # validation pairs per instance, per baseline
+    "cache_dir": "cache",  # renders/ and features/ live here
+    "train_keypoints": None,  # train on the top-k of the extracted keypoints (None: all)
+}
+
+
+#: Value checks of the data section (:func:`synth.config.check_values`).
+DATA_CHECKS = {
+    "instances": Check("int", low=1),
+    "val_instances": Check("int", low=0),
+    "seed": Check("int", low=0),
+    "pairs.easy": Check("int", low=0),
+    "pairs.hard": Check("int", low=0),
+    "val_pairs.easy": Check("int", low=0),
+    "val_pairs.hard": Check("int", low=0),
+    "cache_dir": Check("str"),
+    "train_keypoints": Check("int", low=1, optional=True),
+}
+
+
+
+EVAL_DEFAULTS: dict[str, Any] = {
+    "test_ids": None,  # explicit held-out mesh ids (else: all objects not in the card)
+    "baselines": ["easy", "hard"],  # subsets: easy (15-45 deg), hard (60-90 deg) or "LO,HI"
+    "pairs_per_object": 10,  # test pairs per object and baseline
+    "seed_offset": 2000,  # render seed offset: test views differ from train (0) and val (1000)
+    "mnn_ratio": None,  # Lowe ratio for the +mnn baselines (e.g. 0.8), None = off
+    "which": "best",  # checkpoint weights: best | last
+    # Match-score threshold at test time for every learned matcher (None = each model's own
+    # matcher.filter_threshold), or per matcher name ({lightglue: 0.02}); one value for the
+    # zero-shot and the fine-tuned model of a matcher keeps their comparison fair.
+    "match_threshold": None,
+    # Keypoints per image for every model (None = each checkpoint's own, from its card); one
+    # value for all rows compares matchers on the same keypoints.
+    "max_keypoints": None,
+    "device": "auto",  # auto | cpu | cuda
+    "pose": PoseEstimator.default_conf,
+}
+
+#: Value checks of the eval section (:func:`synth.config.check_values`).
+EVAL_CHECKS = {
+    "pairs_per_object": Check("int", low=1),
+    "seed_offset": Check("int", low=0),
+    "mnn_ratio": Check("float", above=0, high=1, optional=True),
+    "which": Check("str", choices=("best", "last")),
+    "max_keypoints": Check("int", low=1, optional=True),
+}
+
+
+SWEEP_DEFAULTS: dict[str, Any] = {
+    "instances": [0, 10, 20, 30],  # training instances per fine-tune (0 = base, zero-shot)
+    # None: lightglue, plus omniglue / superglue where checkpoints/base/<name> exists
+    "matchers": None,
+    "baselines": [],  # reference rows on the same test pairs: sift+mnn, aliked+mnn
+    "test_ids": None,  # explicit test objects (else a seeded test_fraction of the objects)
+    "test_fraction": 0.3,
+    # The paper's split: train (and validate, tune) on objects of this category, test on every
+    # object of the other categories. None: one pool of all categories (data.category filters
+    # the whole folder first).
+    "train_category": None,
+    # Tuning objects, for recipe choices (bench/recipe_ablations.py), disjoint from the test,
+    # validation and training objects by construction: this many from the end of the pool
+    # order; None = every pool object that the largest fine-tune does not use.
+    "tune_instances": None,
+    "seed": 0,  # split and picture selection
+    "viz_pairs": 2,  # test pairs per subset drawn in matches_*.png
+    # Every matcher on the recipe's number of keypoints (features.extractor.max_keypoints),
+    # also bases pretrained with another count, so that the rows differ only in the matcher.
+    "same_keypoints": True,
+}
+
+
+def finetune_schema() -> dict[str, Any]:
+    return {
+        "data": DATA_DEFAULTS,
+        "render": DEFAULT_RENDER_CONF,
+        # cache_dir None: features go to data.cache_dir/features with the renders.
+        "features": {
+            **FrozenFeatures.default_conf,
+            # open: each extractor / guidance model checks its own keys when it is built
+            "extractor": {"__open__": True, **FrozenFeatures.default_conf["extractor"]},
+            "guidance": {"__open__": True, **FrozenFeatures.default_conf["guidance"]},
+            "cache_dir": None,
+        },
+        "labels": KeypointLabeler.default_conf,
+        "matcher": {"__open__": True, "name": "lightglue"},
+        "train": {**Trainer.default_conf, "best_metric": "acc_mean", "best_mode": "max"},
+        "eval": {"pose": PoseEstimator.default_conf},
+    }
+
+
+def finetune_checks() -> dict[str, Check]:
+    """Value checks of the sections of :func:`finetune_schema` (dotted keys)."""
+    return {
+        **prefixed("data.", DATA_CHECKS),
+        **prefixed("render.", RENDER_CHECKS),
+        "features.extractor.max_keypoints": Check("int", low=1, optional=True),
+        "labels.pos_th": Check("float", above=0),
+        "labels.neg_th": Check("float", above=0),
+        **prefixed("train.", Trainer.conf_checks),
+    }
+
+
+def eval_schema() -> dict[str, Any]:
+    """The recipe schema of ``adapt eval`` / ``adapt sweep``: the fine-tuning sections
+    (:func:`finetune_schema`) with the full ``eval`` section and ``sweep``."""
+    schema = finetune_schema()
+    schema["eval"] = copy.deepcopy(EVAL_DEFAULTS)
+    schema["sweep"] = copy.deepcopy(SWEEP_DEFAULTS)
+    return schema
+
+
+def eval_checks() -> dict[str, Check]:
+    """Value checks of :func:`eval_schema`: the fine-tuning sections' and ``eval``'s."""
+    return {**finetune_checks(), **prefixed("eval.", EVAL_CHECKS)}
 
 
 def recipe_schema() -> dict:
-    """All sections: ``data``, ``render``, ``features``, ``labels``, ``matcher``, ``train``
-    (:func:`adapt.finetune.finetune_schema`), ``eval`` and ``sweep``
-    (:func:`adapt.evaluation.run.eval_schema`)."""
-    from adapt.evaluation.run import eval_schema
-
+    """All sections (:func:`eval_schema`): what every command's config is merged against."""
     return eval_schema()
 
 
 def recipe_checks() -> dict[str, Check]:
-    """The value checks of every section (type, range, choices per dotted key), declared beside
-    each section's defaults: :func:`adapt.finetune.finetune_checks` and
-    :func:`adapt.evaluation.run.eval_checks`."""
-    from adapt.evaluation.run import eval_checks
-
+    """The value checks of every section (:func:`eval_checks`)."""
     return eval_checks()
 
 
-def build_config(recipe: str | None, overrides: list[str] | None = None) -> dict:
+def build_config(recipe: str | None, overrides: Sequence[str] | None = None) -> dict:
     """Defaults < recipe file < ``key=value`` overrides, checked against :func:`recipe_schema`
     (keys) and :func:`recipe_checks` (values)."""
     conf = load_recipe(recipe) if recipe else {}
-    conf = deep_update(conf, parse_overrides(overrides or []))
+    conf = deep_update(conf, parse_overrides(list(overrides or [])))
     return check_values(merge(recipe_schema(), conf), recipe_checks())
+
+
+def finetune_part(conf: dict[str, Any]) -> dict[str, Any]:
+    """The sections of a full config that :class:`adapt.finetune.FinetuneJob` accepts."""
+    out = {k: copy.deepcopy(conf[k]) for k in finetune_schema() if k in conf}
+    out["eval"] = {"pose": copy.deepcopy(conf["eval"]["pose"])}
+    return out

@@ -39,10 +39,8 @@ from adapt.evaluation.run import (
     BASELINE_MATCHERS,
     FeatureBank,
     dump_json,
-    eval_schema,
     evaluate_model,
     features_cache_dir,
-    finetune_part,
     load_eval_model,
     model_protocol,
     record_key,
@@ -54,33 +52,11 @@ from adapt.evaluation.run import (
     summarise,
     write_json,
 )
-from adapt.recipe import recipe_schema
+from adapt.recipe import eval_schema, finetune_part, recipe_schema
 from synth.config import merge
 from synth.outputs import check_output_dir
 
 log = logging.getLogger("adapt.sweep")
-
-SWEEP_DEFAULTS: dict[str, Any] = {
-    "instances": [0, 10, 20, 30],  # training instances per fine-tune (0 = base, zero-shot)
-    # None: lightglue, plus omniglue / superglue where checkpoints/base/<name> exists
-    "matchers": None,
-    "baselines": [],  # reference rows on the same test pairs: sift+mnn, aliked+mnn
-    "test_ids": None,  # explicit test objects (else a seeded test_fraction of the objects)
-    "test_fraction": 0.3,
-    # The paper's split: train (and validate, tune) on objects of this category, test on every
-    # object of the other categories. None: one pool of all categories (data.category filters
-    # the whole folder first).
-    "train_category": None,
-    # Tuning objects, for recipe choices (bench/recipe_ablations.py), disjoint from the test,
-    # validation and training objects by construction: this many from the end of the pool
-    # order; None = every pool object that the largest fine-tune does not use.
-    "tune_instances": None,
-    "seed": 0,  # split and picture selection
-    "viz_pairs": 2,  # test pairs per subset drawn in matches_*.png
-    # Every matcher on the recipe's number of keypoints (features.extractor.max_keypoints),
-    # also bases pretrained with another count, so that the rows differ only in the matcher.
-    "same_keypoints": True,
-}
 
 RESULTS_FORMAT = "omniglue-adapt-sweep"
 RESULTS_VERSION = 1

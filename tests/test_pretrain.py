@@ -229,7 +229,7 @@ def test_pretrain_run_resume_export_evaluate(image_dir, tmp_path, capsys):
     assert main(common + over + ["train.steps=6", "--resume", "--export", str(export)]) == 0
     assert load_checkpoint(out)[0]["step"] == 6
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6]
+    assert [r["step"] for r in rows] == [0, 1, 2, 3, 4, 5, 6]  # step 0: the starting weights
     # the export: two files, float16, strict load into the card's matcher
     assert sorted(p.name for p in export.iterdir()) == ["best.safetensors", "card.json"]
     from safetensors.torch import load_file

@@ -44,15 +44,11 @@ from adapt.evaluation.evaluate import (
 )
 from adapt.evaluation.pose import PoseEstimator
 from adapt.protocol import Protocol, make_protocol, scored_pairs_spec
+from adapt.recipe import build_config, eval_checks, eval_schema
 from synth.config import (
-    Check,
     ConfigError,
     check_values,
-    deep_update,
-    load_recipe,
     merge,
-    parse_overrides,
-    prefixed,
 )
 from synth.outputs import check_output_dir
 
@@ -60,33 +56,6 @@ log = logging.getLogger("adapt.eval")
 
 #: Descriptor baselines that need no training: mutual nearest neighbours on local descriptors.
 BASELINE_MATCHERS = ("sift+mnn", "aliked+mnn")
-
-EVAL_DEFAULTS: dict[str, Any] = {
-    "test_ids": None,  # explicit held-out mesh ids (else: all objects not in the card)
-    "baselines": ["easy", "hard"],  # subsets: easy (15-45 deg), hard (60-90 deg) or "LO,HI"
-    "pairs_per_object": 10,  # test pairs per object and baseline
-    "seed_offset": 2000,  # render seed offset: test views differ from train (0) and val (1000)
-    "mnn_ratio": None,  # Lowe ratio for the +mnn baselines (e.g. 0.8), None = off
-    "which": "best",  # checkpoint weights: best | last
-    # Match-score threshold at test time for every learned matcher (None = each model's own
-    # matcher.filter_threshold), or per matcher name ({lightglue: 0.02}); one value for the
-    # zero-shot and the fine-tuned model of a matcher keeps their comparison fair.
-    "match_threshold": None,
-    # Keypoints per image for every model (None = each checkpoint's own, from its card); one
-    # value for all rows compares matchers on the same keypoints.
-    "max_keypoints": None,
-    "device": "auto",  # auto | cpu | cuda
-    "pose": PoseEstimator.default_conf,
-}
-
-#: Value checks of the eval section (:func:`synth.config.check_values`).
-EVAL_CHECKS = {
-    "pairs_per_object": Check("int", low=1),
-    "seed_offset": Check("int", low=0),
-    "mnn_ratio": Check("float", above=0, high=1, optional=True),
-    "which": Check("str", choices=("best", "last")),
-    "max_keypoints": Check("int", low=1, optional=True),
-}
 
 RESULTS_FORMAT = "omniglue-adapt-eval"
 RESULTS_VERSION = 1
@@ -97,40 +66,9 @@ class EvalError(RuntimeError):
 
 
 # ----------------------------------------------------------------------------- config
-def eval_schema() -> dict[str, Any]:
-    """The recipe schema of ``adapt eval`` / ``adapt sweep``: the fine-tuning sections
-    (:func:`adapt.finetune.finetune_schema`) with the full ``eval`` section and ``sweep``."""
-    from adapt.finetune import finetune_schema
-    from adapt.sweep import SWEEP_DEFAULTS
-
-    schema = finetune_schema()
-    schema["eval"] = copy.deepcopy(EVAL_DEFAULTS)
-    schema["sweep"] = copy.deepcopy(SWEEP_DEFAULTS)
-    return schema
-
-
-def eval_checks() -> dict[str, Check]:
-    """Value checks of :func:`eval_schema`: the fine-tuning sections' and ``eval``'s."""
-    from adapt.finetune import finetune_checks
-
-    return {**finetune_checks(), **prefixed("eval.", EVAL_CHECKS)}
-
-
 def build_eval_config(recipe: str | None, overrides: Sequence[str] | None = None) -> dict:
-    """Defaults < recipe file < ``key=value`` overrides, checked against :func:`eval_schema`
-    (keys) and :func:`eval_checks` (values)."""
-    conf = load_recipe(recipe) if recipe else {}
-    conf = deep_update(conf, parse_overrides(list(overrides or [])))
-    return check_values(merge(eval_schema(), conf), eval_checks())
-
-
-def finetune_part(conf: dict[str, Any]) -> dict[str, Any]:
-    """The sections of a full config that :class:`adapt.finetune.FinetuneJob` accepts."""
-    from adapt.finetune import finetune_schema
-
-    out = {k: copy.deepcopy(conf[k]) for k in finetune_schema() if k in conf}
-    out["eval"] = {"pose": copy.deepcopy(conf["eval"]["pose"])}
-    return out
+    """The config of ``adapt eval`` / ``adapt sweep``: :func:`adapt.recipe.build_config`."""
+    return build_config(recipe, overrides)
 
 
 def parse_baselines(spec: str | Sequence[Any]) -> list[str]:
