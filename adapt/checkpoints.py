@@ -187,7 +187,8 @@ def build_matcher(card: dict[str, Any]) -> BaseMatcher:
 def load_pipeline(
     ckpt: str | Path, which: str = "best", device: str = "auto", cache_dir: str | None = None
 ) -> MatchingPipeline:
-    """Rebuild the features and matcher of a checkpoint folder and load its weights."""
+    """Rebuild the features and matcher of a checkpoint folder and load its weights; the
+    matcher runs at the threshold its card chose on validation (``operating_point``), if any."""
     card = checkpoint_card(ckpt)
     weights = checkpoint_weights(ckpt, which)
     fconf = dict(card["features"])
@@ -197,5 +198,8 @@ def load_pipeline(
     features = FrozenFeatures(fconf)
     matcher = build_matcher(card)
     load_weights(weights, matcher, strict=True)
+    chosen = (card.get("operating_point") or {}).get("match_threshold")
+    if chosen is not None:
+        matcher.set_filter_threshold(chosen)
     dev = resolve_device(device)
     return MatchingPipeline(features, matcher.to(dev).eval(), card, dev)

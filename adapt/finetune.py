@@ -22,17 +22,20 @@ from adapt.checkpoints import (
     CheckpointMismatch,
     card_core,
     checkpoint_card,
+    checkpoint_weights,
     default_base,
     load_base,
 )
 from adapt.data import FrozenFeatures, MatchingPairs, collate, render_sets
 from adapt.device import resolve_device
 from adapt.evaluation.evaluate import EvalResult, evaluate_pairs, matcher_fn
+from adapt.evaluation.operating_point import choose_match_threshold
 from adapt.evaluation.pose import PoseEstimator
 from adapt.models import MATCHERS, get_matcher
 from adapt.protocol import Protocol, make_protocol, scored_pairs_spec
-from adapt.recipe import recipe_checks, recipe_schema
-from adapt.training import Trainer
+from adapt.recipe import VAL_SEED_OFFSET, recipe_checks, recipe_schema
+from adapt.training import Trainer, load_weights, read_card
+from adapt.training.checkpoint import write_card
 from synth.config import ConfigError, check_values, merge
 from synth.gt import KeypointLabeler
 from synth.meshes import MeshError, MeshRecord, load_mesh, scan_meshes
@@ -40,8 +43,6 @@ from synth.outputs import check_output_dir
 
 log = logging.getLogger("adapt.finetune")
 
-#: Render seed offset of validation pairs (training 0, test ``eval.seed_offset`` 2000).
-VAL_SEED_OFFSET = 1000
 
 class FinetuneError(RuntimeError):
     """Bad input detected before any long work."""
@@ -296,7 +297,25 @@ class FinetuneJob:
         trainer = Trainer(
             train_conf, self.model, self.train_pairs, collate, self.out, validate, self.card()
         )
-        return trainer.fit(resume=self.resume)
+        summary = trainer.fit(resume=self.resume)
+        summary["operating_point"] = self.choose_operating_point()
+        return summary
+
+    def choose_operating_point(self) -> dict[str, Any] | None:
+        """Choose the best checkpoint's match threshold on the validation pairs
+        (:func:`adapt.evaluation.operating_point.choose_match_threshold`) and write it into the
+        card as ``operating_point``, which ``adapt eval`` then uses. None without validation."""
+        if self.val_pairs is None or not len(self.val_pairs):
+            return None
+        load_weights(checkpoint_weights(self.out, "best"), self.model, strict=True)
+        chosen = choose_match_threshold(
+            self.model, self.val_pairs, self.device, PoseEstimator(self.conf["eval"]["pose"])
+        )
+        chosen["val_objects"] = sorted(r.mesh_id for r in self.val_objs)
+        card = read_card(self.out)
+        card["operating_point"] = chosen
+        write_card(self.out, card)
+        return chosen
 
 
 def run_finetune(

@@ -96,14 +96,29 @@ def features_part(features_conf: Mapping[str, Any]) -> dict[str, Any]:
     return {"extractor": ex, "guidance": guidance}
 
 
-def operating_point(matcher: str, matcher_conf: Mapping[str, Any] | None) -> dict[str, Any]:
+def operating_point(
+    matcher: str,
+    matcher_conf: Mapping[str, Any] | None,
+    validated: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
     """The protocol's ``operating_point`` of a learned matcher (``matcher_conf``: its resolved
     conf, after any ``eval.match_threshold``) or of a descriptor baseline (``matcher`` ``mnn``,
-    ``matcher_conf`` ``{"mnn_ratio": r}``)."""
+    ``matcher_conf`` ``{"mnn_ratio": r}``).
+
+    ``validated``: when the threshold was chosen on validation pairs
+    (:mod:`adapt.evaluation.operating_point`), ``{"rule", "grid", "val_objects"}``; the protocol
+    then records that rule instead of the value, since two models validated the same way may
+    land on different values and are still scored alike.
+    """
     c = dict(matcher_conf or {})
     if matcher == "mnn":
         return {"matcher": "mnn", "mnn_ratio": c.get("mnn_ratio")}
     out: dict[str, Any] = {"match_threshold": c.get("filter_threshold")}
+    if validated is not None:
+        out["match_threshold"] = {
+            "chosen_on_validation": True,
+            **{k: validated.get(k) for k in ("rule", "grid", "val_objects")},
+        }
     if matcher == "lightglue":
         # kornia's adaptive inference: early exit (depth) and point pruning (width); -1 = off
         out["depth_confidence"] = c.get("depth_confidence")
@@ -135,6 +150,7 @@ def make_protocol(
     pose_backend: str,
     labels: Mapping[str, Any],
     test_set: Mapping[str, Any],
+    validated: Mapping[str, Any] | None = None,
 ) -> Protocol:
     """A :class:`Protocol` from its pieces.
 
@@ -146,12 +162,14 @@ def make_protocol(
             (``PoseEstimator.backend_name``), which replaces ``backend: auto``.
         labels: the label thresholds.
         test_set: :func:`scored_pairs_spec`.
+        validated: how the threshold was chosen on validation pairs, if it was
+            (:func:`operating_point`).
     """
     pose = {k: v for k, v in pose_conf.items() if k != "backend"}
     pose["backend"] = pose_backend
     return Protocol(
         features=_canonical(features_part(features_conf)),
-        operating_point=_canonical(operating_point(matcher, matcher_conf)),
+        operating_point=_canonical(operating_point(matcher, matcher_conf, validated)),
         pose=_canonical(pose),
         labels=_canonical(dict(labels)),
         test_set=_canonical(dict(test_set)),

@@ -32,6 +32,9 @@ from synth.config import (
 from synth.gt import KeypointLabeler
 from synth.pipeline import DEFAULT_RENDER_CONF, RENDER_CHECKS
 
+#: Render seed offset of validation pairs (training 0, test ``eval.seed_offset`` 2000).
+VAL_SEED_OFFSET = 1000
+
 DATA_DEFAULTS: dict[str, Any] = {
     "instances": 10,  # training instances (objects) drawn from --meshes
     "category": None,  # only objects of this category (train and validation)
@@ -61,7 +64,6 @@ DATA_CHECKS = {
 }
 
 
-
 EVAL_DEFAULTS: dict[str, Any] = {
     "test_ids": None,  # explicit held-out mesh ids (else: all objects not in the card)
     "baselines": ["easy", "hard"],  # subsets: easy (15-45 deg), hard (60-90 deg) or "LO,HI"
@@ -77,6 +79,10 @@ EVAL_DEFAULTS: dict[str, Any] = {
     # value for all rows compares matchers on the same keypoints.
     "max_keypoints": None,
     "device": "auto",  # auto | cpu | cuda
+    # Validation objects on which a model without a chosen threshold (a base, zero-shot) gets
+    # one by the fine-tunes' rule (adapt.evaluation.operating_point); e.g. a fine-tune card's
+    # instances.val, so that both rows of a gain are validated alike. None: no such choice.
+    "val_ids": None,
     "pose": PoseEstimator.default_conf,
 }
 

@@ -50,6 +50,7 @@ from adapt.evaluation.run import (
     stable_hash,
     subset_order,
     summarise,
+    validate_threshold,
     write_json,
 )
 from adapt.recipe import eval_schema, finetune_part, recipe_schema
@@ -503,6 +504,8 @@ def run_sweep(
             }
             spec = str(folder)
         model = load_eval_model(spec, conf, bank)
+        if n == 0:
+            validate_threshold(model, meshes, [by_id[i] for i in split.val], conf, progress)
         rows, kept, estimator = _evaluate_cached(
             model, key, datasets, conf, test_key, viz_ids, out, progress
         )

@@ -65,11 +65,13 @@ train:
   seed: 0
 
 eval:
-  # Test pairs per object and baseline: CPU-sized. On 23 YCB test objects (230 pairs per
-  # subset) the measured paired SEs resolve ~5 (Easy) / ~3.6 (Hard) points; 2 points need ~60.
-  pairs_per_object: 10
-  # LightGlue's default 0.1 is too strict on rendered objects: on 21 YCB tuning objects (168
-  # pairs, not test objects) zero-shot Easy acc@5/10/20 rose from 26.2/35.7/46.4 at 0.1 to
-  # 38.1/48.8/60.7 at 0.02 (Hard 2.4/7.1/9.5 -> 2.4/4.8/6.0). One value per matcher, for its
-  # zero-shot and fine-tuned rows alike.
-  match_threshold: {lightglue: 0.02}
+  # Test pairs per object and baseline: 20 (the protocol issue's floor for reported tables).
+  # On 23 YCB test objects the measured paired SEs at 10 per object resolved ~5 (Easy) / ~3.6
+  # (Hard) points; 20 per object resolve ~3.5 / ~2.5.
+  pairs_per_object: 20
+  # null: every model is scored at the threshold chosen on its validation objects (the card's
+  # operating_point; a zero-shot model gets it by the same rule on the same objects in a sweep,
+  # or with eval.val_ids in `adapt eval`), see adapt/evaluation/operating_point.py. The session-2
+  # tables were measured at a fixed {lightglue: 0.02} (chosen on tuning objects: LightGlue's
+  # own 0.1 lost 12-14 Easy points there); pass it to reproduce them.
+  match_threshold: null

@@ -79,9 +79,11 @@ def test_only_the_matcher_trains(finished):
     assert all(torch.equal(frozen_before[k], after[k]) for k in frozen_before)
     assert not job.features.extractor.training
     assert all(not p.requires_grad for p in job.features.extractor.parameters())
-    changed = [
-        k for k, v in job.model.state_dict().items() if not torch.equal(v, matcher_before[k])
-    ]
+    # the last weights moved (job.model holds `best`, which may be the base: do no harm)
+    from safetensors.torch import load_file
+
+    last = load_file(str(job.out / "last.safetensors"))
+    changed = [k for k, v in last.items() if not torch.equal(v, matcher_before[k])]
     assert changed, "the matcher did not change"
     item = job.train_pairs[0]
     assert item["keypoints0"].shape == (64, 2) and item["gt_matches0"].shape == (64,)
@@ -200,3 +202,38 @@ def test_shipped_bases_are_the_default(meshes, tmp_path, name):
     job = FinetuneJob(meshes, conf, tmp_path / "o", progress=False)
     assert job.base_entry["kind"] == "checkpoint" and name in job.base_entry["path"]
     assert job.model.conf["size"] == job.base_entry["matcher"]["conf"]["size"]
+
+
+def test_operating_point_is_chosen_on_validation_and_used_by_eval(finished):
+    """The card's threshold is the grid value that scores best on the validation pairs, each
+    grid score is what the model gets when run at that threshold the ordinary way, and `adapt
+    eval` scores the checkpoint at it unless eval.match_threshold fixes another."""
+    from adapt.evaluation.evaluate import THRESHOLDS, evaluate_pairs, matcher_fn
+    from adapt.evaluation.pose import PoseEstimator
+    from adapt.evaluation.run import load_eval_model, model_protocol
+
+    tmp, job, summary, _, _ = finished
+    ckpt = tmp / "ckpt"
+    op = json.loads((ckpt / "card.json").read_text())["operating_point"]
+    assert summary["operating_point"] == op
+    assert op["match_threshold"] in op["grid"] and op["pairs"] == len(job.val_pairs)
+    assert op["val_objects"] == sorted(r.mesh_id for r in job.val_objs)
+    best = max(op["grid"], key=lambda t: (op["acc_mean"][str(t)], t))
+    assert op["match_threshold"] == best
+    estimator = PoseEstimator(job.conf["eval"]["pose"])
+    for th in (op["grid"][0], op["grid"][-1]):
+        job.model.set_filter_threshold(th)
+        s = evaluate_pairs(job.val_pairs, matcher_fn(job.model, job.device), estimator,
+                           progress=False).summary()  # fmt: skip
+        assert np.mean([s[f"acc@{t}"] for t in THRESHOLDS]) == pytest.approx(
+            op["acc_mean"][str(th)]
+        )
+    conf = tiny_conf(tmp)
+    conf["eval"]["match_threshold"] = None
+    model = load_eval_model(str(ckpt), conf)
+    assert model.matcher_conf["filter_threshold"] == op["match_threshold"]
+    point = model_protocol(model, conf).operating_point["match_threshold"]
+    assert point["chosen_on_validation"] and point["val_objects"] == op["val_objects"]
+    conf["eval"]["match_threshold"] = 0.3
+    fixed = load_eval_model(str(ckpt), conf)
+    assert fixed.matcher_conf["filter_threshold"] == 0.3 and fixed.validated is None

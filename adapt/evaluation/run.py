@@ -174,6 +174,11 @@ class EvalModel:
         identity: everything that decides the matches (weights hash, features, matcher conf).
         matcher_conf: the matcher's resolved conf (threshold applied), or ``{"mnn_ratio": r}``
             for the baselines: the operating point of :func:`model_protocol`.
+        module: the learned matcher itself (None for the baselines), e.g. to choose its
+            threshold on validation pairs.
+        validated: how its threshold was chosen on validation pairs
+            (:func:`adapt.evaluation.operating_point.choose_match_threshold`), or None when it
+            is a fixed value (``eval.match_threshold`` or the model's own).
     """
 
     name: str
@@ -184,6 +189,15 @@ class EvalModel:
     card: dict[str, Any] | None = None
     identity: dict[str, Any] = field(default_factory=dict)
     matcher_conf: dict[str, Any] = field(default_factory=dict)
+    module: Any = None
+    validated: dict[str, Any] | None = None
+
+    def set_validated_threshold(self, chosen: dict[str, Any]) -> None:
+        """Apply a threshold chosen on validation pairs (and record how it was chosen)."""
+        self.module.set_filter_threshold(chosen["match_threshold"])
+        self.matcher_conf = dict(self.module.conf)
+        self.identity = {**self.identity, "filter_threshold": chosen["match_threshold"]}
+        self.validated = dict(chosen)
 
     def describe(self) -> dict[str, Any]:
         return {
@@ -274,7 +288,7 @@ def _checkpoint_model(
     features = bank.get(eval_features(card["features"], conf))
     model = build_matcher(card)
     load_weights(weights, model, strict=True)
-    _apply_match_threshold(model, conf, card["matcher"]["name"])
+    validated = _apply_match_threshold(model, conf, card["matcher"]["name"], card)
     if card["matcher"]["name"] == "lightglue":
         _check_lightglue_features(model, features, f"checkpoint {path}")
     device = resolve_device(conf["eval"]["device"])
@@ -288,19 +302,29 @@ def _checkpoint_model(
     }
     return EvalModel(
         name, kind, card["matcher"]["name"], features, matcher_fn(model, device), card, ident,
-        dict(model.conf),
+        dict(model.conf), model, validated,
     )  # fmt: skip
 
 
-def _apply_match_threshold(model: Any, conf: dict[str, Any], matcher: str) -> None:
+def _apply_match_threshold(
+    model: Any, conf: dict[str, Any], matcher: str, card: dict[str, Any] | None = None
+) -> dict[str, Any] | None:
+    """Set the test-time threshold: ``eval.match_threshold`` when it names one for this
+    matcher, else the one the card chose on its validation objects (``operating_point``), else
+    the model's own. Returns the card's choice when that is what applies."""
     threshold = conf["eval"]["match_threshold"]
     if isinstance(threshold, dict):  # per matcher name, e.g. {lightglue: 0.02, superglue: 0.2}
         threshold = threshold.get(matcher)
+    chosen = (card or {}).get("operating_point")
+    validated = None
+    if threshold is None and chosen and chosen.get("match_threshold") is not None:
+        threshold, validated = chosen["match_threshold"], chosen
     if threshold is not None:
         try:
             model.set_filter_threshold(threshold)
         except ValueError as e:
             raise EvalError(f"eval.match_threshold: {e}") from None
+    return validated
 
 
 def _base_model(name: str, conf: dict[str, Any], bank: FeatureBank) -> EvalModel:
@@ -324,8 +348,9 @@ def _base_model(name: str, conf: dict[str, Any], bank: FeatureBank) -> EvalModel
     ident = {"base": entry, "matcher": {"name": name, "conf": model.conf}}
     ident["features"] = features.identity()
     return EvalModel(
-        name, "base", name, features, matcher_fn(model, device), None, ident, dict(model.conf)
-    )
+        name, "base", name, features, matcher_fn(model, device), None, ident, dict(model.conf),
+        model,
+    )  # fmt: skip
 
 
 def load_eval_model(spec: str, conf: dict[str, Any], bank: FeatureBank | None = None) -> EvalModel:
@@ -357,8 +382,45 @@ def model_protocol(model: EvalModel, conf: dict[str, Any]) -> Protocol:
     backend = PoseEstimator(ev["pose"]).backend_name
     return make_protocol(
         model.features.conf, model.matcher, model.matcher_conf, ev["pose"], backend,
-        conf["labels"], test,
+        conf["labels"], test, model.validated,
     )  # fmt: skip
+
+
+def validate_threshold(
+    model: Any, meshes: Path, val_objects: list[Any], conf: dict[str, Any], progress: bool
+) -> None:
+    """Give a model without a chosen threshold (a base, zero-shot) the one chosen by the
+    fine-tunes' rule on ``val_objects`` (:mod:`adapt.evaluation.operating_point`), unless
+    ``eval.match_threshold`` fixes one for its matcher or the model's card already holds one;
+    so a gain compares two models validated alike."""
+    from adapt.data import MatchingPairs, render_sets
+    from adapt.device import resolve_device
+    from adapt.evaluation.operating_point import choose_match_threshold
+    from adapt.evaluation.pose import PoseEstimator
+    from adapt.recipe import VAL_SEED_OFFSET
+    from synth.gt import KeypointLabeler
+
+    fixed = conf["eval"]["match_threshold"]
+    if isinstance(fixed, dict):
+        fixed = fixed.get(model.matcher)
+    if fixed is not None or model.module is None or model.validated or not val_objects:
+        return
+    sets = render_sets(
+        meshes, val_objects, conf["render"], conf["data"]["val_pairs"],
+        Path(conf["data"]["cache_dir"]), progress, seed_offset=VAL_SEED_OFFSET,
+    )  # fmt: skip
+    pairs = MatchingPairs(sets, model.features, KeypointLabeler(conf["labels"]))
+    pairs.precompute(progress, desc=f"features (validation, {model.name})")
+    device = resolve_device(conf["eval"]["device"])
+    chosen = choose_match_threshold(
+        model.module, pairs, device, PoseEstimator(conf["eval"]["pose"])
+    )
+    chosen["val_objects"] = sorted(r.mesh_id for r in val_objects)
+    model.set_validated_threshold(chosen)
+    print(
+        f"  zero-shot threshold {chosen['match_threshold']} "
+        f"(chosen on {len(pairs)} validation pairs)"
+    )
 
 
 # ----------------------------------------------------------------------------- objects
@@ -543,6 +605,20 @@ def run_eval(
     model = load_eval_model(ckpt, conf)
     records = scan_loadable(meshes, conf)
     objects, held = held_out_objects(records, conf["eval"]["test_ids"], model.card)
+    if conf["eval"]["val_ids"]:
+        by_id = {r.mesh_id: r for r in records}
+        missing = [i for i in conf["eval"]["val_ids"] if i not in by_id]
+        if missing:
+            raise EvalError(f"eval.val_ids not found under --meshes: {', '.join(missing[:5])}")
+        clash = sorted(set(conf["eval"]["val_ids"]) & {r.mesh_id for r in objects})
+        if clash and conf["eval"]["test_ids"] is not None:
+            raise EvalError(f"eval.val_ids include eval.test_ids: {', '.join(clash[:5])}")
+        objects = [r for r in objects if r.mesh_id not in set(conf["eval"]["val_ids"])]
+        held["excluded"] = sorted(set(held["excluded"]) | set(conf["eval"]["val_ids"]))
+        if not objects:
+            raise EvalError("no test object is left once eval.val_ids are taken out")
+        validate_threshold(model, meshes, [by_id[i] for i in conf["eval"]["val_ids"]], conf,
+                           progress)  # fmt: skip
     datasets = render_test_sets(meshes, objects, conf, progress)
     result, _ = evaluate_model(model, datasets, conf, progress)
     protocol = model_protocol(model, conf)

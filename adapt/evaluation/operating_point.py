@@ -1,0 +1,100 @@
+"""The operating point of a learned matcher, chosen on validation pairs.
+
+A matcher's match-score threshold trades precision for recall, and the best value moves when a
+model is fine-tuned (its scores sharpen or soften): LightGlue's own 0.1 is 12-14 points of pose
+accuracy below 0.02 on YCB tuning objects. So every checkpoint carries the threshold chosen on
+its own validation objects, by one written rule (:func:`choose_match_threshold`): the value of
+:data:`THRESHOLD_GRID` with the highest mean rotation accuracy over @5/10/20 deg, ties to the
+higher threshold (fewer, surer matches). A zero-shot model is given its threshold by the same
+rule on the same validation objects, so the two rows of a gain differ only in the weights.
+
+The matcher runs once per pair, at threshold 0; a higher threshold keeps the mutual matches
+whose score exceeds it, which is exactly what the model's own filter does (mutual nearest
+neighbours, then ``score > threshold``; LightGlue's early exit and pruning do not depend on the
+threshold), so the grid costs one forward pass and one pose estimate per value.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from adapt.evaluation.evaluate import THRESHOLDS, evaluate_pairs
+from adapt.evaluation.pose import PoseEstimator
+
+#: Match-score thresholds tried (probabilities of the mutual match).
+THRESHOLD_GRID: tuple[float, ...] = (0.01, 0.02, 0.05, 0.1, 0.2, 0.3)
+
+#: The rule, as written into cards and protocols.
+RULE = "max mean rot acc@5/10/20 on the validation pairs over the grid; ties to the higher"
+
+
+def _scored_matches(model: torch.nn.Module, pairs: Any, device: torch.device) -> list[tuple]:
+    """Per pair: (matches0, matching_scores0) at threshold 0, as numpy arrays."""
+    from adapt.data import collate
+
+    old = float(model.conf["filter_threshold"])
+    model.set_filter_threshold(0.0)
+    was = model.training
+    model.eval()
+    out = []
+    try:
+        with torch.no_grad():
+            for i in range(len(pairs)):
+                batch = {k: v.to(device) for k, v in collate([pairs[i]]).items()}
+                pred = model(batch)
+                out.append(
+                    (
+                        pred["matches0"][0].cpu().numpy().astype(np.int64),
+                        pred["matching_scores0"][0].float().cpu().numpy(),
+                    )
+                )
+    finally:
+        model.set_filter_threshold(old)
+        model.train(was)
+    return out
+
+
+def choose_match_threshold(
+    model: torch.nn.Module,
+    pairs: Any,
+    device: torch.device,
+    estimator: PoseEstimator,
+    grid: tuple[float, ...] = THRESHOLD_GRID,
+) -> dict[str, Any]:
+    """The threshold of ``grid`` that scores best on ``pairs`` (see the module docstring).
+
+    Args:
+        model: a learned matcher with ``set_filter_threshold`` and ``matching_scores0`` output.
+        pairs: validation pairs (:class:`adapt.data.MatchingPairs`), in their render order.
+        device: where the model runs.
+        estimator: the pose estimator of the evaluation.
+        grid: thresholds to try.
+
+    Returns:
+        ``{"match_threshold", "rule", "grid", "acc_mean": {threshold: value}, "pairs"}``
+        (accuracies in %); ``match_threshold`` is None when there are no pairs.
+    """
+    if len(pairs) == 0:
+        return {"match_threshold": None, "rule": RULE, "grid": list(grid), "acc_mean": {},
+                "pairs": 0}  # fmt: skip
+    scored = _scored_matches(model, pairs, device)
+    means: dict[float, float] = {}
+    for th in grid:
+
+        def match(batch, th=th):
+            m0, s0 = scored[int(batch["index"][0])]
+            return np.where(s0 > th, m0, -1)
+
+        s = evaluate_pairs(pairs, match, estimator, progress=False).summary()
+        means[th] = float(np.mean([s[f"acc@{t}"] for t in THRESHOLDS]))
+    best = max(grid, key=lambda t: (means[t], t))
+    return {
+        "match_threshold": float(best),
+        "rule": RULE,
+        "grid": [float(t) for t in grid],
+        "acc_mean": {str(t): v for t, v in means.items()},
+        "pairs": len(pairs),
+    }
