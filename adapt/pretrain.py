@@ -53,7 +53,7 @@ from adapt.megadepth import MEGADEPTH_DEFAULTS, MEGADEPTH_LABELS, MegaDepthPairs
 from adapt.models import MATCHERS, get_matcher
 from adapt.models.warm_start import lightglue_state, warm_start_from_lightglue
 from adapt.training import Trainer, load_weights, read_card, save_weights
-from adapt.training.engine import derive_seed
+from adapt.training.seeding import derive_seed
 from adapt.weights import sha256_file
 from synth.config import (
     ConfigError,

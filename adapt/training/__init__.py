@@ -1,7 +1,10 @@
 """The generic training engine: :class:`Trainer`, checkpoints and ``torchrun`` support.
 
 Used by ``adapt finetune`` and ``adapt pretrain`` alike; it knows nothing of matchers, features
-or evaluation (see :mod:`adapt.training.engine` for the model/data contract).
+or evaluation (see :mod:`adapt.training.engine` for the model/data contract). The modules, each
+importing only those listed before it: ``checkpoint`` and ``distributed`` (output folder,
+``torchrun``), ``seeding``, ``loading`` (data order), ``optim`` (what is trained and how),
+``metrics_log``, and ``engine`` (the :class:`Trainer` that puts them together).
 """
 
 from .checkpoint import (
@@ -13,7 +16,9 @@ from .checkpoint import (
     save_weights,
 )
 from .distributed import DistEnv, is_main_process
-from .engine import StepBatchSampler, Trainer, TrainingError, lr_factor, select_trainable
+from .engine import Trainer, TrainingError
+from .loading import StepBatchSampler
+from .optim import lr_factor, select_trainable
 
 __all__ = [
     "CheckpointError",

@@ -11,39 +11,39 @@ It knows nothing about matchers. It needs:
   changes the training trajectory).
 
 Determinism: step ``s`` trains on the ``s``-th batch of a stream of per-epoch permutations seeded
-by ``(seed, epoch)`` (:class:`StepBatchSampler`), and before each sample is loaded the global
-torch (CPU) / numpy / python RNGs are seeded from ``(seed, step, position in the global batch)``
-(in the worker, or around the call in the main process). The data is thus a pure function of
-``(seed, step)``: the same with 0 or N workers, after a resume, or split over DDP ranks. The
-model's own randomness (dropout) uses the global RNGs, seeded from ``(seed, rank)`` at the start
-and saved in every checkpoint.
+by ``(seed, epoch)`` (:class:`~adapt.training.loading.StepBatchSampler`), and before each sample
+is loaded the global torch (CPU) / numpy / python RNGs are seeded from ``(seed, step, position in
+the global batch)`` (in the worker, or around the call in the main process). The data is thus a
+pure function of ``(seed, step)``: the same with 0 or N workers, after a resume, or split over
+DDP ranks. The model's own randomness (dropout) uses the global RNGs, seeded from ``(seed,
+rank)`` at the start and saved in every checkpoint.
 
-See :mod:`adapt.training.checkpoint` for the output layout and :mod:`adapt.training.distributed`
-for ``torchrun``.
+This module holds the :class:`Trainer`: the fit loop, one training step, validation and the
+choice of ``best``, the trainer state and its checkpoints. Its parts live beside it:
+:mod:`~adapt.training.loading` (data order and loader), :mod:`~adapt.training.seeding` (seeds
+and RNG states), :mod:`~adapt.training.optim` (parameter selection, AdamW, lr schedule, L2-SP),
+:mod:`~adapt.training.metrics_log` (metrics files, TensorBoard). See
+:mod:`adapt.training.checkpoint` for the output layout and :mod:`adapt.training.distributed` for
+``torchrun``.
 """
 
 from __future__ import annotations
 
 import contextlib
-import csv
 import datetime
-import functools
 import json
 import logging
 import math
 import numbers
-import random
-import re
 import time
-import warnings
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, Dataset, Sampler, get_worker_info
+from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from adapt.device import resolve_device
@@ -51,181 +51,24 @@ from synth.config import Check, ConfigError, merge
 
 from . import checkpoint as ckpt
 from . import distributed as dist_utils
+from .loading import make_loader, to_device
+from .metrics_log import MetricsLog, log_scalars, open_tensorboard
+from .optim import (
+    grad_scaler,
+    l2sp_anchor,
+    l2sp_penalty,
+    make_optimizer,
+    restore_conf_lr,
+    scheduler_step,
+    select_trainable,
+)
+from .seeding import TAG_RANK, derive_seed, rng_preserved, rng_state, seed_globals, set_rng_state
 
 log = logging.getLogger("adapt.training")
-
-#: Domain tags so that seeds derived for different purposes never coincide.
-_TAG_PERM, _TAG_SAMPLE, _TAG_RANK, _TAG_WORKER, _TAG_LOADER = 1, 2, 3, 4, 5
-_SCHED_WARNING = r"Detected call of `lr_scheduler.step\(\)` before `optimizer.step\(\)`"
 
 
 class TrainingError(RuntimeError):
     """Training cannot go on (diverged, inconsistent checkpoint, bad model output)."""
-
-
-# ----------------------------------------------------------------------------- seeds & RNG
-def derive_seed(*parts: int) -> int:
-    """A 63-bit seed that is a pure function of ``parts`` (non-negative ints)."""
-    ss = np.random.SeedSequence([int(p) & 0xFFFFFFFFFFFFFFFF for p in parts])
-    return int(ss.generate_state(1, np.uint64)[0] >> np.uint64(1))
-
-
-def _seed_cpu_globals(seed: int) -> None:
-    torch.default_generator.manual_seed(seed)
-    np.random.seed(seed % 2**32)
-    random.seed(seed)
-
-
-def _seed_globals(seed: int) -> None:
-    torch.manual_seed(seed)  # CPU and every CUDA device
-    np.random.seed(seed % 2**32)
-    random.seed(seed)
-
-
-def _np_state() -> dict:
-    name, keys, pos, has_gauss, gauss = np.random.get_state()
-    return {
-        "name": name,
-        "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
-        "pos": int(pos),
-        "has_gauss": int(has_gauss),
-        "gauss": float(gauss),
-    }
-
-
-def _set_np_state(st: dict) -> None:
-    keys = st["keys"].numpy().astype(np.uint32)
-    np.random.set_state((st["name"], keys, st["pos"], st["has_gauss"], st["gauss"]))
-
-
-def rng_state(device: torch.device) -> dict:
-    """Global RNG states (torch CPU, numpy, python, and ``device``'s CUDA generator)."""
-    st = {"torch": torch.get_rng_state(), "numpy": _np_state(), "python": random.getstate()}
-    if device.type == "cuda":
-        st["cuda"] = torch.cuda.get_rng_state(device)
-    return st
-
-
-def set_rng_state(st: dict, device: torch.device) -> None:
-    torch.set_rng_state(st["torch"])
-    _set_np_state(st["numpy"])
-    random.setstate(st["python"])
-    if device.type == "cuda" and "cuda" in st:
-        torch.cuda.set_rng_state(st["cuda"], device)
-
-
-@contextlib.contextmanager
-def _rng_preserved(device: torch.device) -> Iterator[None]:
-    st = rng_state(device)
-    try:
-        yield
-    finally:
-        set_rng_state(st, device)
-
-
-# ----------------------------------------------------------------------------- data order
-class StepBatchSampler(Sampler):
-    """Batches as a pure function of ``(seed, step)``, for steps ``start .. stop-1``.
-
-    The global batch of step ``s`` is the ``s``-th batch of ``batch_size`` in the concatenation of
-    per-epoch permutations ``perm(seed, epoch)``: with ``n >= batch_size`` an epoch holds
-    ``n // batch_size`` batches (the ``n % batch_size`` leftovers differ between epochs); with
-    fewer samples than a batch, consecutive epochs are laid end to end. Rank ``r`` of
-    ``world_size`` receives the contiguous slice ``r * b .. (r + 1) * b`` (``b = batch_size //
-    world_size``). Items are ``(step, position in global batch, dataset index)`` triples, read by
-    the engine's seeding dataset wrapper.
-    """
-
-    def __init__(
-        self,
-        n: int,
-        batch_size: int,
-        seed: int,
-        start: int = 0,
-        stop: int | None = None,
-        rank: int = 0,
-        world_size: int = 1,
-    ):
-        if n <= 0:
-            raise ValueError("the training set is empty")
-        if batch_size % world_size:
-            raise ValueError(f"batch_size {batch_size} is not divisible by world size {world_size}")
-        self.n, self.batch_size, self.seed = int(n), int(batch_size), int(seed)
-        self.start, self.stop = int(start), (None if stop is None else int(stop))
-        self.rank, self.world_size = rank, world_size
-        self.local = batch_size // world_size
-        self._cache: dict[int, np.ndarray] = {}
-
-    def permutation(self, epoch: int) -> np.ndarray:
-        if epoch not in self._cache:
-            if len(self._cache) > 4:
-                self._cache.clear()
-            rng = np.random.default_rng([_TAG_PERM, self.seed & 0xFFFFFFFFFFFFFFFF, epoch])
-            self._cache[epoch] = rng.permutation(self.n)
-        return self._cache[epoch]
-
-    def global_batch(self, step: int) -> np.ndarray:
-        n, b = self.n, self.batch_size
-        if n >= b:
-            epoch, k = divmod(step, n // b)
-            return self.permutation(epoch)[k * b : (k + 1) * b]
-        pos = np.arange(step * b, (step + 1) * b)
-        return np.array([self.permutation(int(p // n))[p % n] for p in pos])
-
-    def batch(self, step: int) -> list[tuple[int, int, int]]:
-        idx = self.global_batch(step)
-        lo = self.rank * self.local
-        return [(step, lo + j, int(idx[lo + j])) for j in range(self.local)]
-
-    def __iter__(self) -> Iterator[list[tuple[int, int, int]]]:
-        s = self.start
-        while self.stop is None or s < self.stop:
-            yield self.batch(s)
-            s += 1
-
-    def __len__(self) -> int:
-        if self.stop is None:
-            raise TypeError("an endless StepBatchSampler has no length")
-        return max(0, self.stop - self.start)
-
-
-class _SeededDataset(Dataset):
-    """Seeds the global RNGs from ``(seed, step, position)`` before loading each sample."""
-
-    def __init__(self, dataset: Dataset, seed: int):
-        self.dataset, self.seed = dataset, seed
-
-    def __len__(self) -> int:
-        return len(self.dataset)  # type: ignore[arg-type]
-
-    def __getitem__(self, key: tuple[int, int, int]) -> Any:
-        step, pos, idx = key
-        s = derive_seed(_TAG_SAMPLE, self.seed, step, pos)
-        if get_worker_info() is not None:
-            _seed_cpu_globals(s)
-            return self.dataset[idx]
-        saved = (torch.get_rng_state(), np.random.get_state(), random.getstate())
-        try:
-            _seed_cpu_globals(s)
-            return self.dataset[idx]
-        finally:
-            torch.set_rng_state(saved[0])
-            np.random.set_state(saved[1])
-            random.setstate(saved[2])
-
-
-def _worker_init(seed: int, rank: int, worker_id: int) -> None:
-    _seed_globals(derive_seed(_TAG_WORKER, seed, rank, worker_id))
-
-
-def _to_device(x: Any, device: torch.device, non_blocking: bool) -> Any:
-    if isinstance(x, Tensor):
-        return x.to(device, non_blocking=non_blocking)
-    if isinstance(x, Mapping):
-        return {k: _to_device(v, device, non_blocking) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return type(x)(_to_device(v, device, non_blocking) for v in x)
-    return x
 
 
 def _nonfinite_keys(batch: Any, prefix: str = "") -> list[str]:
@@ -240,75 +83,6 @@ def _nonfinite_keys(batch: Any, prefix: str = "") -> list[str]:
         for i, v in enumerate(batch):
             out += _nonfinite_keys(v, f"{prefix}[{i}]")
     return out
-
-
-# ----------------------------------------------------------------------------- schedule & params
-def lr_factor(schedule: Mapping[str, Any], step: int) -> float:
-    """Multiplier of the base lr for the update of step ``step`` (0-based).
-
-    ``exp``: 1 up to the hinge step ``start``, then ``decay ** (step - start)``; ``constant``: 1.
-    With ``warmup = w > 0`` the factor is also multiplied by ``(step + 1) / w`` for ``step < w``.
-    """
-    kind = schedule["type"]
-    if kind == "exp":
-        f = float(schedule["decay"]) ** max(0, step - int(schedule["start"]))
-    elif kind == "constant":
-        f = 1.0
-    else:
-        raise ConfigError(f"unknown lr_schedule.type '{kind}'. Valid types: exp, constant")
-    warmup = int(schedule.get("warmup", 0) or 0)
-    if warmup > 0 and step < warmup:
-        f *= (step + 1) / warmup
-    return f
-
-
-def _matches(name: str, pattern: str, rx: re.Pattern | None) -> bool:
-    prefix = pattern.rstrip(".")
-    return (
-        name == prefix
-        or name.startswith(prefix + ".")
-        or (rx is not None and rx.fullmatch(name) is not None)
-    )
-
-
-def select_trainable(
-    model: nn.Module, spec: str | list[str] | None
-) -> list[tuple[str, nn.Parameter]]:
-    """The ``(name, parameter)`` pairs to optimise; the other parameters get requires_grad=False.
-
-    ``spec``: ``"all"`` (every parameter that requires grad), or a list of entries, each a module
-    path prefix (``"layers.8"`` selects ``layers.8.*``, not ``layers.80``) or a regular expression
-    matched against the full parameter name (``r"layers\\.[78]\\..*"``). Parameters that
-    already have requires_grad=False are never trained. An entry that matches nothing is an error.
-    """
-    named = list(model.named_parameters())
-    if spec is None or spec == "all":
-        chosen = [(n, p) for n, p in named if p.requires_grad]
-    else:
-        patterns = [spec] if isinstance(spec, str) else [str(s) for s in spec]
-        compiled: list[re.Pattern | None] = []
-        for pat in patterns:
-            try:
-                compiled.append(re.compile(pat))
-            except re.error:
-                compiled.append(None)
-        for pat, rx in zip(patterns, compiled):
-            if not any(_matches(n, pat, rx) for n, _ in named):
-                sample = ", ".join(n for n, _ in named[:12]) + (" ..." if len(named) > 12 else "")
-                raise ConfigError(
-                    f"train_params entry '{pat}' matches no parameter of {type(model).__name__}. "
-                    f"Parameter names look like: {sample}"
-                )
-        for n, p in named:
-            if not any(_matches(n, pat, rx) for pat, rx in zip(patterns, compiled)):
-                p.requires_grad_(False)
-        chosen = [(n, p) for n, p in named if p.requires_grad]
-    if not chosen:
-        raise ConfigError(
-            f"no trainable parameter in {type(model).__name__} (train_params={spec!r}; "
-            "parameters with requires_grad=False are never trained)"
-        )
-    return chosen
 
 
 def _numeric_metrics(raw: Any) -> dict[str, float]:
@@ -326,68 +100,6 @@ def _numeric_metrics(raw: Any) -> dict[str, float]:
     if dropped:
         log.debug("validation entries that are not numbers are not logged: %s", dropped)
     return out
-
-
-# ----------------------------------------------------------------------------- metrics files
-def _clean(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
-
-
-class MetricsLog:
-    """``metrics.jsonl`` (one JSON object per row) and ``metrics.csv`` (union of the columns)."""
-
-    def __init__(self, out_dir: Path, keep_until: int | None):
-        self.jsonl, self.csv = out_dir / "metrics.jsonl", out_dir / "metrics.csv"
-        self.rows: list[dict] = []
-        if keep_until is not None and self.jsonl.is_file():
-            for line in self.jsonl.read_text().splitlines():
-                try:
-                    row = json.loads(line)
-                except json.JSONDecodeError:  # a line cut by a kill
-                    continue
-                if row.get("step", 0) <= keep_until:
-                    self.rows.append(row)
-        self.columns: list[str] = []
-        for row in self.rows:
-            self._add_columns(row)
-        text = "".join(json.dumps(r) + "\n" for r in self.rows)
-        ckpt.atomic_write(self.jsonl, lambda tmp: tmp.write_text(text), fsync=False)
-        self._rewrite_csv()
-
-    def _add_columns(self, row: dict) -> bool:
-        new = [k for k in row if k not in self.columns]
-        self.columns += new
-        return bool(new)
-
-    def _rewrite_csv(self) -> None:
-        def write(tmp: Path) -> None:
-            with open(tmp, "w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=self.columns, restval="")
-                w.writeheader()
-                w.writerows(self.rows)
-
-        ckpt.atomic_write(self.csv, write, fsync=False)
-
-    def append(self, row: dict) -> None:
-        row = {k: _clean(v) for k, v in row.items()}
-        self.rows.append(row)
-        with open(self.jsonl, "a") as f:
-            f.write(json.dumps(row) + "\n")
-        if self._add_columns(row):
-            self._rewrite_csv()
-        else:
-            with open(self.csv, "a", newline="") as f:
-                csv.DictWriter(f, fieldnames=self.columns, restval="").writerow(row)
-
-
-def _tensorboard(out_dir: Path, purge_step: int | None) -> Any:
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:  # tensorboard is optional
-        return None
-    return SummaryWriter(str(out_dir / "tensorboard"), purge_step=purge_step)
 
 
 # ----------------------------------------------------------------------------- trainer
@@ -409,7 +121,8 @@ class Trainer:
       skipped (no update; the data and lr schedule move on) with a warning; more than
       ``max_bad_steps`` such steps in a row raise :class:`TrainingError`.
     - ``train_params``: ``"all"`` or a list of module-path prefixes / full-name regexes (see
-      :func:`select_trainable`); parameters left out get ``requires_grad=False`` on the model.
+      :func:`~adapt.training.optim.select_trainable`); parameters left out get
+      ``requires_grad=False`` on the model.
     - ``l2sp``: adds ``l2sp * sum ||w - w0||^2`` over the trained parameters, ``w0`` = their
       values when the run started (saved in the trainer state, restored on resume).
     - ``fit(resume=True)`` continues from the latest checkpoint (or starts at step 0 when there
@@ -509,20 +222,11 @@ class Trainer:
             self.net = self.model
 
         c = self.conf
-        self.optimizer = torch.optim.AdamW(
-            [p for _, p in self.params], lr=float(c["lr"]), weight_decay=float(c["weight_decay"])
-        )
-        schedule = dict(c["lr_schedule"])
-        lr_factor(schedule, 0)  # validates the type
-
-        def factor(step: int) -> float:
-            return lr_factor(schedule, step)
-
-        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, factor)
-        self.scaler = _grad_scaler(self.amp_dtype == torch.float16)
+        self.optimizer, self.scheduler = make_optimizer(self.params, c)
+        self.scaler = grad_scaler(self.amp_dtype == torch.float16)
         self.anchor: dict[str, Tensor] | None = None
         if float(c["l2sp"]) > 0:
-            self.anchor = {n: p.detach().clone() for n, p in self.params}
+            self.anchor = l2sp_anchor(self.params)
 
         self.step = 0
         self.best: dict[str, Any] = {
@@ -593,27 +297,17 @@ class Trainer:
 
     def _loader(self, start: int) -> DataLoader:
         c = self.conf
-        sampler = StepBatchSampler(
-            len(self.train_set),  # type: ignore[arg-type]
-            int(c["batch_size"]),
-            int(c["seed"]),
+        return make_loader(
+            self.train_set,
+            self.collate_fn,
+            batch_size=int(c["batch_size"]),
+            seed=int(c["seed"]),
             start=start,
             stop=int(c["steps"]),
             rank=self.env.rank,
             world_size=self.env.world_size,
-        )
-        nw = int(c["num_workers"])
-        gen = torch.Generator().manual_seed(derive_seed(_TAG_LOADER, int(c["seed"]), self.env.rank))
-        return DataLoader(
-            _SeededDataset(self.train_set, int(c["seed"])),
-            batch_sampler=sampler,
-            collate_fn=self.collate_fn,
-            num_workers=nw,
+            num_workers=int(c["num_workers"]),
             pin_memory=self.device.type == "cuda",
-            worker_init_fn=functools.partial(_worker_init, int(c["seed"]), self.env.rank)
-            if nw
-            else None,
-            generator=gen,
         )
 
     # ------------------------------------------------------------------ state
@@ -669,13 +363,7 @@ class Trainer:
         self.optimizer.load_state_dict(st["optimizer"])
         self.scheduler.load_state_dict(st["scheduler"])
         self.step = int(st["step"])
-        # the conf's lr / weight decay win over the saved ones (identical when unchanged)
-        self.scheduler.base_lrs = [float(c["lr"]) for _ in self.optimizer.param_groups]
-        for g, base in zip(self.optimizer.param_groups, self.scheduler.base_lrs):
-            g["initial_lr"] = base
-            g["weight_decay"] = float(c["weight_decay"])
-            g["lr"] = base * lr_factor(c["lr_schedule"], self.step)
-        self.scheduler._last_lr = [g["lr"] for g in self.optimizer.param_groups]
+        restore_conf_lr(self.optimizer, self.scheduler, c, self.step)
         if self.scaler.is_enabled() and st.get("scaler"):
             self.scaler.load_state_dict(st["scaler"])
         self.best = dict(st["best"])
@@ -699,7 +387,7 @@ class Trainer:
                 len(rngs),
                 self.env.world_size,
             )
-            _seed_globals(derive_seed(_TAG_RANK, int(c["seed"]), self.env.rank, self.step))
+            seed_globals(derive_seed(TAG_RANK, int(c["seed"]), self.env.rank, self.step))
 
     def _session_elapsed(self) -> float:
         return time.perf_counter() - self._t_start if hasattr(self, "_t_start") else 0.0
@@ -722,7 +410,7 @@ class Trainer:
         objective = total
         reg = None
         if self.anchor is not None:
-            reg = sum(((p.float() - self.anchor[n].float()) ** 2).sum() for n, p in self.params)
+            reg = l2sp_penalty(self.params, self.anchor)
             objective = total + float(c["l2sp"]) * reg
         local_bad = not bool(torch.isfinite(objective.detach()))
         flag = torch.tensor([float(local_bad)], device=self.device)
@@ -761,7 +449,7 @@ class Trainer:
             return None
         self.scaler.step(self.optimizer)
         self.scaler.update()
-        self._scheduler_step()
+        scheduler_step(self.scheduler)
         self.bad_streak = 0
         out = {"loss": float(total.detach())}
         for k, v in losses.items():
@@ -772,14 +460,9 @@ class Trainer:
         out["grad_norm"] = gn
         return out
 
-    def _scheduler_step(self) -> None:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=_SCHED_WARNING)
-            self.scheduler.step()
-
     def _skip(self, why: str) -> None:
         self.optimizer.zero_grad(set_to_none=True)
-        self._scheduler_step()
+        scheduler_step(self.scheduler)
         self.bad_streak += 1
         self.skipped_total += 1
         limit = int(self.conf["max_bad_steps"])
@@ -811,7 +494,7 @@ class Trainer:
             try:
                 was_training = self.model.training
                 self.model.eval()
-                with torch.no_grad(), _rng_preserved(self.device):
+                with torch.no_grad(), rng_preserved(self.device):
                     raw = self.validate(self.model)
                 self.model.train(was_training)
                 result = _numeric_metrics(raw)
@@ -938,7 +621,7 @@ class Trainer:
             _, model_state, st = loaded
             self._load_state(model_state, st)
         else:
-            _seed_globals(derive_seed(_TAG_RANK, int(c["seed"]), self.env.rank))
+            seed_globals(derive_seed(TAG_RANK, int(c["seed"]), self.env.rank))
         start = self.step
         self.bad_streak = 0
         self.t_val = self.t_ckpt = self.t_wait = 0.0
@@ -949,7 +632,7 @@ class Trainer:
             ckpt.refresh_views(self.out_dir)
             ckpt.prune(self.out_dir)
             metrics = MetricsLog(self.out_dir, keep_until=start)
-            self.tb = _tensorboard(self.out_dir, purge_step=start if start else None)
+            self.tb = open_tensorboard(self.out_dir, purge_step=start if start else None)
         if start >= steps:
             if start > steps:
                 log.warning(
@@ -986,7 +669,7 @@ class Trainer:
                 wait = time.perf_counter() - tw
                 self.t_wait += wait
                 acc_wait += wait
-                batch = _to_device(batch, self.device, non_blocking)
+                batch = to_device(batch, self.device, non_blocking)
                 stats = self._train_step(batch)
                 self.step += 1
                 s = self.step
@@ -1053,9 +736,7 @@ class Trainer:
                     assert metrics is not None
                     metrics.append(row)
                     if self.tb is not None:
-                        for k, v in row.items():
-                            if k != "step" and isinstance(v, (int, float)) and v is not None:
-                                self.tb.add_scalar(k, v, s)
+                        log_scalars(self.tb, row, s)
                 pbar.update(1)
         finally:
             pbar.close()
@@ -1110,9 +791,3 @@ class Trainer:
                 "total_elapsed_s": round(self.elapsed_prior + wall, 3),
             },
         }
-
-
-def _grad_scaler(enabled: bool) -> Any:
-    if hasattr(torch, "amp") and hasattr(torch.amp, "GradScaler"):
-        return torch.amp.GradScaler("cuda", enabled=enabled)
-    return torch.cuda.amp.GradScaler(enabled=enabled)  # torch < 2.3

@@ -1,0 +1,148 @@
+"""What training optimises and how: parameter selection, AdamW, the lr schedule, L2-SP, AMP scaler.
+
+- :func:`select_trainable`: the parameters that ``train_params`` selects (the others are frozen);
+- :func:`make_optimizer`: AdamW over them with the ``lr_schedule`` of :func:`lr_factor`;
+- :func:`restore_conf_lr`: after loading a saved optimizer, the conf's lr / weight decay win;
+- :func:`l2sp_anchor` / :func:`l2sp_penalty`: the L2-SP regulariser towards the starting weights;
+- :func:`grad_scaler`: the fp16 loss scaler (a no-op one otherwise).
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from synth.config import ConfigError
+
+_SCHED_WARNING = r"Detected call of `lr_scheduler.step\(\)` before `optimizer.step\(\)`"
+
+
+def lr_factor(schedule: Mapping[str, Any], step: int) -> float:
+    """Multiplier of the base lr for the update of step ``step`` (0-based).
+
+    ``exp``: 1 up to the hinge step ``start``, then ``decay ** (step - start)``; ``constant``: 1.
+    With ``warmup = w > 0`` the factor is also multiplied by ``(step + 1) / w`` for ``step < w``.
+    """
+    kind = schedule["type"]
+    if kind == "exp":
+        f = float(schedule["decay"]) ** max(0, step - int(schedule["start"]))
+    elif kind == "constant":
+        f = 1.0
+    else:
+        raise ConfigError(f"unknown lr_schedule.type '{kind}'. Valid types: exp, constant")
+    warmup = int(schedule.get("warmup", 0) or 0)
+    if warmup > 0 and step < warmup:
+        f *= (step + 1) / warmup
+    return f
+
+
+def _matches(name: str, pattern: str, rx: re.Pattern | None) -> bool:
+    prefix = pattern.rstrip(".")
+    return (
+        name == prefix
+        or name.startswith(prefix + ".")
+        or (rx is not None and rx.fullmatch(name) is not None)
+    )
+
+
+def select_trainable(
+    model: nn.Module, spec: str | list[str] | None
+) -> list[tuple[str, nn.Parameter]]:
+    """The ``(name, parameter)`` pairs to optimise; the other parameters get requires_grad=False.
+
+    ``spec``: ``"all"`` (every parameter that requires grad), or a list of entries, each a module
+    path prefix (``"layers.8"`` selects ``layers.8.*``, not ``layers.80``) or a regular expression
+    matched against the full parameter name (``r"layers\\.[78]\\..*"``). Parameters that
+    already have requires_grad=False are never trained. An entry that matches nothing is an error.
+    """
+    named = list(model.named_parameters())
+    if spec is None or spec == "all":
+        chosen = [(n, p) for n, p in named if p.requires_grad]
+    else:
+        patterns = [spec] if isinstance(spec, str) else [str(s) for s in spec]
+        compiled: list[re.Pattern | None] = []
+        for pat in patterns:
+            try:
+                compiled.append(re.compile(pat))
+            except re.error:
+                compiled.append(None)
+        for pat, rx in zip(patterns, compiled):
+            if not any(_matches(n, pat, rx) for n, _ in named):
+                sample = ", ".join(n for n, _ in named[:12]) + (" ..." if len(named) > 12 else "")
+                raise ConfigError(
+                    f"train_params entry '{pat}' matches no parameter of {type(model).__name__}. "
+                    f"Parameter names look like: {sample}"
+                )
+        for n, p in named:
+            if not any(_matches(n, pat, rx) for pat, rx in zip(patterns, compiled)):
+                p.requires_grad_(False)
+        chosen = [(n, p) for n, p in named if p.requires_grad]
+    if not chosen:
+        raise ConfigError(
+            f"no trainable parameter in {type(model).__name__} (train_params={spec!r}; "
+            "parameters with requires_grad=False are never trained)"
+        )
+    return chosen
+
+
+def make_optimizer(
+    params: list[tuple[str, nn.Parameter]], conf: Mapping[str, Any]
+) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
+    """AdamW over ``params`` (``conf``: ``lr``, ``weight_decay``, ``lr_schedule``) and its
+    schedule, stepped once per training step (also a skipped one) by :func:`scheduler_step`."""
+    optimizer = torch.optim.AdamW(
+        [p for _, p in params], lr=float(conf["lr"]), weight_decay=float(conf["weight_decay"])
+    )
+    schedule = dict(conf["lr_schedule"])
+    lr_factor(schedule, 0)  # validates the type
+
+    def factor(step: int) -> float:
+        return lr_factor(schedule, step)
+
+    return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def scheduler_step(scheduler: torch.optim.lr_scheduler.LRScheduler) -> None:
+    # a skipped step (or one the GradScaler skips) moves the schedule without an optimizer
+    # step, on purpose: torch's warning about that order is noise here
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=_SCHED_WARNING)
+        scheduler.step()
+
+
+def restore_conf_lr(
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LambdaLR,
+    conf: Mapping[str, Any],
+    step: int,
+) -> None:
+    """After loading a saved optimizer and scheduler at ``step``: the conf's lr / weight decay
+    win over the saved ones (identical when unchanged)."""
+    scheduler.base_lrs = [float(conf["lr"]) for _ in optimizer.param_groups]
+    for g, base in zip(optimizer.param_groups, scheduler.base_lrs):
+        g["initial_lr"] = base
+        g["weight_decay"] = float(conf["weight_decay"])
+        g["lr"] = base * lr_factor(conf["lr_schedule"], step)
+    scheduler._last_lr = [g["lr"] for g in optimizer.param_groups]
+
+
+def l2sp_anchor(params: list[tuple[str, nn.Parameter]]) -> dict[str, Tensor]:
+    """The values ``w0`` that L2-SP pulls the trained parameters towards: those of now."""
+    return {n: p.detach().clone() for n, p in params}
+
+
+def l2sp_penalty(params: list[tuple[str, nn.Parameter]], anchor: Mapping[str, Tensor]) -> Tensor:
+    """``sum ||w - w0||^2`` over the trained parameters (in float32)."""
+    return sum(((p.float() - anchor[n].float()) ** 2).sum() for n, p in params)
+
+
+def grad_scaler(enabled: bool) -> Any:
+    """A GradScaler, active only when ``enabled`` (fp16 autocast on CUDA)."""
+    if hasattr(torch, "amp") and hasattr(torch.amp, "GradScaler"):
+        return torch.amp.GradScaler("cuda", enabled=enabled)
+    return torch.cuda.amp.GradScaler(enabled=enabled)  # torch < 2.3
