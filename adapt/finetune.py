@@ -43,6 +43,7 @@ log = logging.getLogger("adapt.finetune")
 #: Render seed offset of validation pairs (training 0, test ``eval.seed_offset`` 2000).
 VAL_SEED_OFFSET = 1000
 
+
 class FinetuneError(RuntimeError):
     """Bad input detected before any long work."""
 

@@ -61,7 +61,6 @@ DATA_CHECKS = {
 }
 
 
-
 EVAL_DEFAULTS: dict[str, Any] = {
     "test_ids": None,  # explicit held-out mesh ids (else: all objects not in the card)
     "baselines": ["easy", "hard"],  # subsets: easy (15-45 deg), hard (60-90 deg) or "LO,HI"
