@@ -44,7 +44,6 @@ from synth.outputs import check_output_dir
 log = logging.getLogger("adapt.finetune")
 
 
-
 class FinetuneError(RuntimeError):
     """Bad input detected before any long work."""
 
