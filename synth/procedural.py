@@ -686,11 +686,8 @@ def write_scene_meshes(
         if all(f.is_file() for f in files):
             continue
         mesh = scene_mesh(np.random.default_rng([seed, i]), texture, n_objects)
-        folder.mkdir(parents=True, exist_ok=True)
         header = f"# omniglue-adapt procedural scene, seed {seed}, scene {i}\n"
-        _write_atomic(files[0], _png_bytes(mesh.visual.material.image))
-        _write_atomic(files[1], _mtl_text(header).encode())
-        _write_atomic(files[2], _obj_text(mesh, header, f"scene_{i:04d}").encode())
+        _write_object(files, mesh, header, f"scene_{i:04d}")
     return folders
 
 
@@ -718,12 +715,18 @@ def write_demo_meshes(out_dir: str | Path, n: int = 6, seed: int = 0) -> list[Pa
         if all(f.is_file() for f in files):
             continue
         mesh = demo_mesh(kind, np.random.default_rng([seed, i]))
-        folder.mkdir(parents=True, exist_ok=True)
         header = f"# omniglue-adapt procedural demo mesh: {kind}, seed {seed}, object {i}\n"
-        _write_atomic(files[0], _png_bytes(mesh.visual.material.image))
-        _write_atomic(files[1], _mtl_text(header).encode())
-        _write_atomic(files[2], _obj_text(mesh, header, f"{kind}_{i:03d}").encode())
+        _write_object(files, mesh, header, f"{kind}_{i:03d}")
     return folders
+
+
+def _write_object(files: list[Path], mesh: trimesh.Trimesh, header: str, name: str) -> None:
+    """``files`` = [texture.png, model.mtl, model.obj] of one textured mesh, each renamed into
+    place (an interrupted write leaves no partial file)."""
+    files[0].parent.mkdir(parents=True, exist_ok=True)
+    _write_atomic(files[0], _png_bytes(mesh.visual.material.image))
+    _write_atomic(files[1], _mtl_text(header).encode())
+    _write_atomic(files[2], _obj_text(mesh, header, name).encode())
 
 
 def _write_atomic(path: Path, data: bytes) -> None:

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from photos import noise_photo
 
 from adapt.checkpoints import BASE_DIR, build_matcher, checkpoint_card, load_base
 from adapt.cli import main
@@ -54,20 +55,13 @@ TINY = [
 ]
 
 
-def _texture(h: int, w: int, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    img = cv2.resize(rng.integers(0, 256, (h // 8, w // 8, 3), dtype=np.uint8), (w, h))
-    img = cv2.addWeighted(img, 0.6, rng.integers(0, 256, (h, w, 3), dtype=np.uint8), 0.4, 0)
-    return np.ascontiguousarray(img)
-
-
 @pytest.fixture(scope="module")
 def image_dir(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("images")
     for k in range(4):
         sub = root / ("a" if k % 2 else "b")
         sub.mkdir(exist_ok=True)
-        cv2.imwrite(str(sub / f"img{k}.png"), _texture(150 + 10 * k, 200, k))
+        cv2.imwrite(str(sub / f"img{k}.png"), noise_photo(150 + 10 * k, 200, k))
     return root
 
 
@@ -75,7 +69,7 @@ def image_dir(tmp_path_factory) -> Path:
 @pytest.mark.parametrize("preset", ["sh100", "sh200"])
 def test_homography_gt_is_exact(preset):
     conf = check_homography_conf({"preset": preset, "size": [160, 120]})
-    image = _texture(300, 400, 0)
+    image = noise_photo(300, 400, 0)
     for seed in range(6):  # both swap outcomes occur
         p = sample_pair(image, np.random.default_rng(seed), conf)
         src, H = p["source"], p["H_0to1"]
@@ -317,7 +311,7 @@ def test_megadepth_fake_scene(tmp_path):
     t = np.array([-0.3, 0.02, 0.05])
     n, d = np.array([0.0, 0.0, 1.0]), 4.0
     depth0, depth1, Hm = _plane_views(K, R, t, n, d, (w, h))
-    tex = _texture(h, w, 3)
+    tex = noise_photo(h, w, 3)
     img1 = warp_image(tex, np.linalg.inv(Hm), (w, h))
     root = tmp_path / "megadepth"
     poses = [np.eye(4), np.eye(4)]

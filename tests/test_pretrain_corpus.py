@@ -12,6 +12,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 from kornia.feature.lightglue import LightGlue as KorniaLightGlue
+from photos import noise_photo
 
 from adapt.cli import main
 from adapt.homography import ImageSource
@@ -22,18 +23,11 @@ from synth.photos import DEBIAN_PHOTO_PACKAGES, DEBIAN_PHOTOS, debian_photos
 from synth.procedural import photo_texture, scene_mesh, write_scene_meshes
 
 
-def _photo(h: int, w: int, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    img = cv2.resize(rng.integers(0, 256, (h // 8, w // 8, 3), dtype=np.uint8), (w, h))
-    img = cv2.addWeighted(img, 0.6, rng.integers(0, 256, (h, w, 3), dtype=np.uint8), 0.4, 0)
-    return np.ascontiguousarray(img)
-
-
 @pytest.fixture(scope="module")
 def photo_dir(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("photos")
     for k in range(6):
-        cv2.imwrite(str(root / f"p{k}.png"), _photo(180, 240, k))
+        cv2.imwrite(str(root / f"p{k}.png"), noise_photo(180, 240, k))
     return root
 
 
@@ -64,8 +58,8 @@ def test_debian_source_loads_downscaled_photos():
 
 
 def test_folder_images_are_downscaled_to_max_side(tmp_path):
-    cv2.imwrite(str(tmp_path / "big.png"), _photo(600, 1000, 0))
-    cv2.imwrite(str(tmp_path / "small.png"), _photo(90, 120, 1))
+    cv2.imwrite(str(tmp_path / "big.png"), noise_photo(600, 1000, 0))
+    cv2.imwrite(str(tmp_path / "small.png"), noise_photo(90, 120, 1))
     src = ImageSource(tmp_path, max_side=500)
     assert src.load("big.png").shape == (300, 500, 3)
     assert src.load("small.png").shape == (90, 120, 3)
