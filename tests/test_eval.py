@@ -254,3 +254,21 @@ def test_eval_table_names_the_error_of_each_accuracy():
     all_row = dict(zip(heads, re.split(r"\s{2,}", lines[-1])))
     assert all_row["rot acc@5"] == "50.0" and all_row["max(R,t) acc@5"] == "25.0"
     assert "rot acc = % of pairs with rotation error" in "\n".join(lines)
+
+
+def test_zero_shot_threshold_is_chosen_on_val_ids(meshes, cache, tmp_path):
+    """`adapt eval --ckpt lightglue eval.val_ids=[...]`: the zero-shot model gets its threshold
+    by the fine-tunes' rule on those objects, which leave the test set, and its protocol says
+    so (so it compares with a fine-tune validated on the same objects)."""
+    from synth.meshes import scan_meshes
+
+    ids = sorted(r.mesh_id for r in scan_meshes(meshes))
+    out = tmp_path / "zero"
+    rc = run_eval_cli(meshes, cache, "lightglue", out, overrides=(
+        f"eval.val_ids=[{ids[0]}]", "data.val_pairs.easy=1", "data.val_pairs.hard=0",
+        "eval.match_threshold=null"))  # fmt: skip
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())
+    assert ids[0] not in res["test_objects"] and len(res["test_objects"]) == len(ids) - 1
+    point = res["protocol"]["operating_point"]["match_threshold"]
+    assert point["chosen_on_validation"] and point["val_objects"] == [ids[0]]

@@ -387,7 +387,7 @@ def model_protocol(model: EvalModel, conf: dict[str, Any]) -> Protocol:
 
 
 def validate_threshold(
-    model: Any, meshes: Path, val_objects: list[Any], conf: dict[str, Any], progress: bool
+    model: Any, meshes: str | Path, val_objects: list[Any], conf: dict[str, Any], progress: bool
 ) -> None:
     """Give a model without a chosen threshold (a base, zero-shot) the one chosen by the
     fine-tunes' rule on ``val_objects`` (:mod:`adapt.evaluation.operating_point`), unless
@@ -406,7 +406,7 @@ def validate_threshold(
     if fixed is not None or model.module is None or model.validated or not val_objects:
         return
     sets = render_sets(
-        meshes, val_objects, conf["render"], conf["data"]["val_pairs"],
+        Path(meshes), val_objects, conf["render"], conf["data"]["val_pairs"],
         Path(conf["data"]["cache_dir"]), progress, seed_offset=VAL_SEED_OFFSET,
     )  # fmt: skip
     pairs = MatchingPairs(sets, model.features, KeypointLabeler(conf["labels"]))
