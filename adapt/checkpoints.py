@@ -117,7 +117,8 @@ class MatchingPipeline:
         """Match two ``H x W x 3`` uint8 RGB images.
 
         Returns ``keypoints0`` (N x 2), ``keypoints1`` (M x 2), ``matches0`` (N, -1 = none),
-        ``scores0`` (N) and the matched point arrays ``points0``/``points1`` (K x 2).
+        ``scores0`` (N), the matched point arrays ``points0``/``points1`` (K x 2) and
+        ``valid0``/``valid1`` (N / M bool: real keypoints, which precede any padding).
         """
         from adapt.data import _view_tensors, collate
 
@@ -140,6 +141,8 @@ class MatchingPipeline:
             "scores0": pred["matching_scores0"][0].cpu().numpy(),
             "points0": k0[valid],
             "points1": k1[m0[valid]],
+            "valid0": item["mask0"].numpy(),
+            "valid1": item["mask1"].numpy(),
         }
 
 
@@ -154,13 +157,26 @@ def load_pipeline(
     ckpt: str | Path, which: str = "best", device: str = "auto", cache_dir: str | None = None
 ) -> MatchingPipeline:
     """Rebuild the features and matcher of a checkpoint folder and load its weights."""
-    card = checkpoint_card(ckpt)
-    weights = checkpoint_weights(ckpt, which)
+    return build_pipeline(checkpoint_card(ckpt), checkpoint_weights(ckpt, which), device, cache_dir)
+
+
+def build_pipeline(
+    card: dict[str, Any],
+    weights: str | Path,
+    device: str = "auto",
+    cache_dir: str | None = None,
+    matcher_conf: dict[str, Any] | None = None,
+) -> MatchingPipeline:
+    """The features and matcher that ``card`` describes, with ``weights`` loaded strictly;
+    ``matcher_conf`` overrides entries of the card's matcher config (e.g. ``filter_threshold``)."""
     fconf = dict(card["features"])
     fconf["device"] = device
     if cache_dir is not None:
         fconf["cache_dir"] = cache_dir
     features = FrozenFeatures(fconf)
+    if matcher_conf:
+        card = {**card, "matcher": {**card["matcher"]}}
+        card["matcher"]["conf"] = {**card["matcher"]["conf"], **matcher_conf}
     matcher = build_matcher(card)
     load_weights(weights, matcher, strict=True)
     dev = resolve_device(device)

@@ -192,6 +192,13 @@ def _cmd_match(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from adapt.export import export_checkpoint
+
+    print(export_checkpoint(args.ckpt, args.format, args.out, which=args.which).message())
+    return 0
+
+
 def _cmd_weights(args: argparse.Namespace) -> int:
     from adapt.weights import format_weights_table, weights_table
 
@@ -420,6 +427,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="also write the Markdown table here")
     p.set_defaults(func=_cmd_compare)
 
+    p = sub.add_parser(
+        "export",
+        help="export a checkpoint for kornia / the reference LightGlue, or as one safetensors file",
+        description="kornia | lightglue: a LightGlue checkpoint as the state_dict those "
+        "LightGlue classes load with strict=True, plus FILE.json (expected features, settings to "
+        "run with). safetensors: any matcher as one file with its card (adapt.load reads it).",
+    )
+    p.add_argument("ckpt", help="checkpoint folder (with card.json)")
+    p.add_argument("--format", required=True, help="kornia | lightglue | safetensors")
+    p.add_argument("--out", required=True, help="output file (.pth or .safetensors)")
+    p.add_argument("--which", default="best", help="best | last")
+    p.set_defaults(func=_cmd_export)
+
     p = sub.add_parser("weights", help="list every weight file and where it resolves")
     p.set_defaults(func=_cmd_weights)
 
@@ -483,6 +503,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from adapt.checkpoints import CheckpointMismatch
     from adapt.compare import CompareError
     from adapt.evaluation.run import EvalError
+    from adapt.export import ExportError
     from adapt.finetune import FinetuneError
     from adapt.homography import ImageSourceError
     from adapt.megadepth import MegaDepthError
@@ -505,6 +526,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
         ImageSourceError,
         MegaDepthError,
         EvalError,
+        ExportError,
         SweepError,
         CheckpointMismatch,
         CompareError,

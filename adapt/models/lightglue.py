@@ -172,6 +172,14 @@ class LightGlue(BaseMatcher):
         super().set_filter_threshold(threshold)
         self.net.conf.filter_threshold = self.conf["filter_threshold"]  # kornia's own matches
 
+    def set_confidence(self, depth_confidence: float, width_confidence: float) -> None:
+        """Change inference's early exit / point pruning (-1 turns one off); kornia reads both
+        at every forward, so the weights and the rest of the config are untouched."""
+        for key, value in (("depth_confidence", depth_confidence),
+                           ("width_confidence", width_confidence)):  # fmt: skip
+            self.conf[key] = float(value)
+            setattr(self.net.conf, key, float(value))
+
     # ------------------------------------------------------------------ inference (kornia)
     def _forward(self, data: dict[str, Tensor]) -> dict[str, Any]:
         for i in "01":

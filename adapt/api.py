@@ -1,0 +1,213 @@
+"""The Python API: load a checkpoint and match, fine-tune and evaluate from Python.
+
+>>> import adapt
+>>> matcher = adapt.load("checkpoints/shoes-10")          # folder, or a safetensors export
+>>> out = matcher.match("a.png", "b.png")                 # paths, images or tensors
+>>> out["keypoints0"][out["matches"][:, 0]]               # K x 2 matched points in image 0
+>>> adapt.finetune(meshes="scans/", out="ckpt", recipe="quick", train={"steps": 600})
+>>> adapt.evaluate("ckpt", meshes="scans/", out="report", **{"eval.pairs_per_object": 5})
+
+``finetune`` and ``evaluate`` take the same settings as the ``adapt`` command: a recipe plus
+overrides, given as keyword arguments, either whole sections (``train={"steps": 40}``) or dotted
+keys (``**{"train.steps": 40}``); unknown keys are an error listing the valid ones.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from synth.config import deep_update
+
+#: What :func:`load` accepts as an image: a path, an ``H x W x 3`` uint8 RGB array, or a tensor
+#: (``C x H x W`` float in [0, 1], LightGlue's ``load_image`` layout, with C = 1 or 3, or
+#: ``H x W x 3`` uint8).
+Image = str | Path | np.ndarray | Tensor
+
+
+def as_rgb(image: Image) -> np.ndarray:
+    """``image`` as an ``H x W x 3`` uint8 RGB array (see :data:`Image`)."""
+    from synth.dataset import read_image
+
+    if isinstance(image, (str, Path)):
+        return read_image(Path(image))
+    if isinstance(image, Tensor):
+        t = image.detach().cpu()
+        if t.ndim == 4 and t.shape[0] == 1:
+            t = t[0]
+        if t.ndim == 3 and t.shape[0] in (1, 3) and t.is_floating_point():
+            t = (t.clamp(0, 1) * 255).round().to(torch.uint8).permute(1, 2, 0)
+        image = t.numpy()
+    arr = np.asarray(image)
+    if arr.ndim == 2:
+        arr = arr[..., None]
+    if arr.ndim != 3 or arr.shape[2] not in (1, 3):
+        raise ValueError(f"expected an H x W x 3 image or a C x H x W tensor, got {arr.shape}")
+    if arr.dtype != np.uint8:
+        raise ValueError(f"expected uint8 pixels (or a float tensor in [0, 1]), got {arr.dtype}")
+    return np.ascontiguousarray(np.repeat(arr, 3, axis=2) if arr.shape[2] == 1 else arr)
+
+
+@dataclass
+class Matcher:
+    """A loaded checkpoint: frozen features + matcher (:class:`adapt.checkpoints.MatchingPipeline`).
+
+    Attributes:
+        pipeline: features, matcher, card and device.
+        settings: the inference settings applied on top of the card (LightGlue: early exit and
+            pruning, see :func:`adapt.export.lightglue_run_settings`), and why.
+    """
+
+    pipeline: Any
+    settings: dict[str, Any]
+
+    @property
+    def card(self) -> dict[str, Any]:
+        return self.pipeline.card
+
+    def extract(self, image: Image) -> dict[str, Tensor]:
+        """Frozen features of one image: ``keypoints`` N x 2 (pixels, top-left pixel centre at
+        (0, 0)), ``keypoint_scores`` N, ``descriptors`` N x D, ``image_size`` (W, H), and
+        ``dino`` N x C when the checkpoint uses DINOv2 guidance."""
+        rgb = as_rgb(image)
+        feats = self.pipeline.features(rgb)
+        keep = feats["mask"].bool()
+        out = {k: v[keep] for k, v in feats.items() if k != "mask"}
+        out["image_size"] = torch.tensor([rgb.shape[1], rgb.shape[0]], dtype=torch.float32)
+        return out
+
+    def match(self, image0: Image, image1: Image) -> dict[str, Tensor]:
+        """Match two images (see :data:`Image`).
+
+        Returns ``keypoints0`` N x 2 and ``keypoints1`` M x 2 (pixels), ``matches`` K x 2
+        (index into keypoints0, index into keypoints1), ``scores`` K (match confidence in
+        [0, 1]), ``matches0`` N (-1 = unmatched) and the matched points ``points0``/``points1``
+        K x 2, as tensors on the CPU.
+        """
+        res = self.pipeline.match(as_rgb(image0), as_rgb(image1))
+        n0, n1 = int(res.pop("valid0").sum()), int(res.pop("valid1").sum())
+        out = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in res.items()}
+        for key, n in (("keypoints0", n0), ("matches0", n0), ("scores0", n0), ("keypoints1", n1)):
+            out[key] = out[key][:n]  # padding (feature extractors pad to max_keypoints) dropped
+        m0 = out["matches0"]
+        idx0 = torch.nonzero(m0 >= 0).squeeze(-1)
+        out["matches"] = torch.stack([idx0, m0[idx0]], -1)
+        out["scores"] = out.pop("scores0")[idx0]
+        return out
+
+
+def load(
+    ckpt: str | Path,
+    which: str = "best",
+    device: str = "auto",
+    cache_dir: str | None = "",
+    **matcher_conf: Any,
+) -> Matcher:
+    """Load a checkpoint folder (``card.json`` + weights) or a ``safetensors`` export.
+
+    Args:
+        which: ``best`` | ``last`` weights of a folder.
+        cache_dir: feature cache folder; ``""`` (default) caches nothing, None keeps the card's.
+        **matcher_conf: matcher settings overriding the card's (e.g. ``filter_threshold=0.1``,
+            LightGlue's ``depth_confidence=-1``).
+
+    For a LightGlue checkpoint whose layers were fine-tuned, early exit and point pruning are
+    turned off unless ``matcher_conf`` sets them: its confidence heads were not trained
+    (:func:`adapt.export.lightglue_run_settings`).
+    """
+    from adapt.checkpoints import build_pipeline, checkpoint_card, checkpoint_weights
+    from adapt.export import lightglue_run_settings, read_safetensors_card
+
+    path = Path(ckpt)
+    card = read_safetensors_card(path) if path.is_file() else None
+    if card is not None:
+        weights = path
+    else:
+        card, weights = checkpoint_card(path), checkpoint_weights(path, which)
+    pipe = build_pipeline(card, weights, device, cache_dir, matcher_conf)
+    settings: dict[str, Any] = {}
+    model = pipe.matcher
+    chosen = {"depth_confidence", "width_confidence"} & set(matcher_conf)
+    if card["matcher"]["name"] == "lightglue" and not chosen:
+        run_with, why = lightglue_run_settings(model)
+        model.set_confidence(run_with["depth_confidence"], run_with["width_confidence"])
+        settings = {**run_with, "why": why}
+    return Matcher(pipe, settings)
+
+
+def _nested(overrides: dict[str, Any]) -> dict[str, Any]:
+    """Keyword overrides (sections or dotted keys) as one nested dict."""
+    out: dict[str, Any] = {}
+    for key, value in overrides.items():
+        parts = key.split(".")
+        node: dict[str, Any] = value
+        for p in reversed(parts[1:]):
+            node = {p: node}
+        out = deep_update(out, {parts[0]: node})
+    return out
+
+
+def _config(recipe: str | None, overrides: dict[str, Any]) -> dict[str, Any]:
+    from adapt.evaluation.run import build_eval_config, eval_schema
+    from synth.config import merge
+
+    return merge(eval_schema(), deep_update(build_eval_config(recipe), _nested(overrides)))
+
+
+def finetune(
+    meshes: str | Path,
+    out: str | Path,
+    recipe: str | None = "quick",
+    matcher: str | None = None,
+    base: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    **overrides: Any,
+) -> dict[str, Any]:
+    """``adapt finetune`` from Python; returns the training summary (``out``, ``best``, ...).
+
+    Args:
+        meshes: folder of target-domain meshes; out: checkpoint folder to write.
+        recipe: recipe name or path (the CLI's default, ``quick``); matcher: retarget the
+            recipe to another matcher (``--matcher``); base: checkpoint to start from.
+        **overrides: recipe keys, as sections (``data={"instances": 10}``) or dotted keys.
+    """
+    from adapt.finetune import for_matcher, run_finetune
+
+    conf = _config(recipe, overrides)
+    if matcher is not None:
+        conf = for_matcher(conf, matcher)
+    return run_finetune(meshes, conf, out, base=base, resume=resume, progress=progress)
+
+
+def evaluate(
+    ckpt: str | Path,
+    out: str | Path,
+    meshes: str | Path | None = None,
+    photos: str | Path | None = None,
+    recipe: str | None = "quick",
+    progress: bool = True,
+    **overrides: Any,
+) -> dict[str, Any]:
+    """``adapt eval`` from Python on rendered held-out objects (``meshes``) or on posed photos
+    in COLMAP's text format (``photos``); writes ``out/results.json`` and returns it.
+
+    Args:
+        ckpt: checkpoint folder, matcher name (zero-shot) or baseline (``sift+mnn``).
+        **overrides: recipe keys, as sections (``eval={"pairs_per_object": 5}``) or dotted keys.
+    """
+    from adapt.evaluation.run import run_eval
+
+    if (meshes is None) == (photos is None):
+        raise ValueError("pass exactly one of meshes= (rendered test pairs) or photos=")
+    conf = _config(recipe, overrides)
+    if photos is not None:
+        from adapt.evaluation.photos import run_photo_eval
+
+        return run_photo_eval(photos, str(ckpt), conf, out, progress=progress)
+    return run_eval(meshes, str(ckpt), conf, out, progress=progress)
