@@ -75,6 +75,14 @@ def _cmd_render(args: argparse.Namespace) -> int:
             print(f"preview: {sheet}")
         else:
             print("preview: no pairs to show")
+    if args.colmap:
+        from synth import dataset as ds
+        from synth.colmap import write_render_models
+
+        out = Path(args.out)
+        records = ds.read_manifest(ds.shard_manifest_path(out, *shard))
+        models = write_render_models(out, out / "colmap", records)
+        print(f"colmap: {len(models)} text models in {out / 'colmap'}")
     return 0 if summary.rendered + summary.reused > 0 else 1
 
 
@@ -179,16 +187,22 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
 
 def _cmd_match(args: argparse.Namespace) -> int:
     from adapt.checkpoints import load_pipeline
-    from adapt.viz import draw_matches
+    from adapt.evaluation.pose import PoseEstimator
+    from adapt.viz import draw_pose_matches, epipolar_inliers
     from synth.dataset import read_image
 
     pipe = load_pipeline(args.ckpt, which=args.which, device=args.device, cache_dir="")
     img0, img1 = read_image(Path(args.image0)), read_image(Path(args.image1))
     res = pipe.match(img0, img1)
     n = len(res["points0"])
-    draw_matches(img0, img1, res["points0"], res["points1"], args.out,
-                 title=f"{Path(args.ckpt).name}: {n} matches")  # fmt: skip
-    print(f"{n} matches; picture: {args.out}")
+    # No cameras known: inliers of a fundamental matrix (the pose estimator's pixel threshold).
+    inliers = epipolar_inliers(
+        res["points0"], res["points1"], PoseEstimator.default_conf["ransac_th_px"]
+    )
+    draw_pose_matches(img0, img1, res["points0"], res["points1"], inliers, None, args.out,
+                      Path(args.ckpt).name)  # fmt: skip
+    kept = "no epipolar model" if inliers is None else f"{int(inliers.sum())} inliers"
+    print(f"{n} matches, {kept}; picture: {args.out}")
     return 0
 
 
@@ -230,9 +244,18 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     conf = build_eval_config(args.recipe, overrides)
     name = Path(args.ckpt).name.replace("+", "-") or "model"
     out = Path(args.out or f"eval/{name}")
-    results = run_eval(args.meshes, args.ckpt, conf, out, progress=not args.quiet)
+    if (args.meshes is None) == (args.photos is None):
+        raise ConfigError("pass --meshes (rendered test pairs) or --photos (COLMAP models)")
+    if args.photos is not None:
+        from adapt.evaluation.photos import run_photo_eval
+
+        results = run_photo_eval(args.photos, args.ckpt, conf, out, not args.quiet, args.draw)
+    else:
+        results = run_eval(args.meshes, args.ckpt, conf, out, not args.quiet, args.draw)
     print(format_eval_table(results))
     print(f"results: {out / 'results.json'}")
+    if args.draw:
+        print(f"pictures: {out / 'matches'}")
     return 0
 
 
@@ -297,6 +320,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--background", default=None, help="black | white | noise | images")
     p.add_argument("--platform", default=None, help="OpenGL platform: osmesa (default) | egl")
     p.add_argument("--preview", action="store_true", help="write OUT/preview.png")
+    p.add_argument(
+        "--colmap", action="store_true", help="also write OUT/colmap/<mesh_id>/: COLMAP text "
+        "models of the renders (what `adapt eval --photos` reads)",
+    )  # fmt: skip
     p.add_argument("--strict", action="store_true", help="a mesh that fails to load is fatal")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_config_args(p)
@@ -364,13 +391,23 @@ def build_parser() -> argparse.ArgumentParser:
         "relative pose and report pose accuracy/AUC @5/10/20, match precision/recall, failures "
         "and near-identity poses per subset and category; writes OUT/results.json.",
     )
-    p.add_argument("--meshes", required=True, help="folder of target-domain meshes")
+    p.add_argument("--meshes", default=None, help="folder of target-domain meshes")
+    p.add_argument(
+        "--photos",
+        default=None,
+        help="instead of --meshes: folder of posed photos, COLMAP text models (cameras.txt, "
+        "images.txt, images/), one per object; pose metrics only",
+    )
     p.add_argument(
         "--ckpt",
         required=True,
         help="checkpoint folder, a matcher name (its base weights, zero-shot) or a baseline: "
         "sift+mnn, aliked+mnn",
     )
+    p.add_argument(
+        "--draw", type=int, default=0, help="draw N pairs per subset to OUT/matches/ (RANSAC "
+        "inliers green, outliers red, rotation error in the title)",
+    )  # fmt: skip
     p.add_argument(
         "--baseline", default=None, help="subsets, e.g. easy,hard (default) or easy,30,50"
     )

@@ -87,3 +87,47 @@ def stack_rows(rows: list[np.ndarray], gap: int = 6) -> np.ndarray:
         out[y : y + r.shape[0], : r.shape[1]] = r
         y += r.shape[0] + gap
     return out
+
+
+def pose_title(
+    label: str, n_matches: int, inliers: np.ndarray | None, rot_err: float | None
+) -> str:
+    """``label: K matches, I inliers, rot. err E deg`` (``pose failed`` without a pose;
+    no error part where the true pose is unknown, ``rot_err`` None)."""
+    text = f"{label}: {n_matches} matches, "
+    if inliers is None:
+        return text + "pose failed"
+    text += f"{int(inliers.sum())} inliers"
+    if rot_err is not None:
+        text += f", rot. err {rot_err:.1f} deg" if np.isfinite(rot_err) else ", rot. err inf"
+    return text
+
+
+def draw_pose_matches(
+    image0: np.ndarray,
+    image1: np.ndarray,
+    points0: np.ndarray,
+    points1: np.ndarray,
+    inliers: np.ndarray | None,
+    rot_err: float | None,
+    out: str | Path,
+    label: str = "",
+) -> Path:
+    """Matches after RANSAC: inliers green, outliers red (all red when no pose was found), the
+    counts and the rotation error (deg, None = unknown) in the title; writes ``out`` (PNG)."""
+    correct = np.zeros(len(points0), bool) if inliers is None else np.asarray(inliers, bool)
+    title = pose_title(label, len(points0), inliers, rot_err)
+    return draw_matches(image0, image1, points0, points1, out, correct, title)
+
+
+def epipolar_inliers(points0: np.ndarray, points1: np.ndarray, th_px: float) -> np.ndarray | None:
+    """RANSAC inliers (K bool) of a fundamental matrix between K matched points (pixels), for
+    pictures of pairs whose cameras are unknown; None when fewer than 8 matches or no model."""
+    if len(points0) < 8:
+        return None
+    F, mask = cv2.findFundamentalMat(
+        points0.astype(np.float64), points1.astype(np.float64), cv2.USAC_MAGSAC, th_px, 0.999
+    )
+    if F is None or mask is None:
+        return None
+    return mask.ravel().astype(bool)

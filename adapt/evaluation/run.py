@@ -73,13 +73,16 @@ class EvalError(RuntimeError):
 # ----------------------------------------------------------------------------- config
 def eval_schema() -> dict[str, Any]:
     """The recipe schema of ``adapt eval`` / ``adapt sweep``: the fine-tuning sections
-    (:func:`adapt.finetune.finetune_schema`) with the full ``eval`` section and ``sweep``."""
+    (:func:`adapt.finetune.finetune_schema`) with the full ``eval`` section, ``sweep`` and
+    ``photos`` (:mod:`adapt.evaluation.photos`)."""
+    from adapt.evaluation.photos import photo_schema
     from adapt.finetune import finetune_schema
     from adapt.sweep import SWEEP_DEFAULTS
 
     schema = finetune_schema()
     schema["eval"] = copy.deepcopy(EVAL_DEFAULTS)
     schema["sweep"] = copy.deepcopy(SWEEP_DEFAULTS)
+    schema["photos"] = photo_schema()
     return schema
 
 
@@ -539,8 +542,10 @@ def run_eval(
     conf: dict[str, Any],
     out: str | Path,
     progress: bool = True,
+    draw: int = 0,
 ) -> dict[str, Any]:
-    """The whole ``adapt eval`` job; writes ``out/results.json`` and returns its content."""
+    """The whole ``adapt eval`` job; writes ``out/results.json`` and returns its content; with
+    ``draw > 0`` also ``out/matches/<subset>_<k>.png`` of the first ``draw`` pairs per subset."""
     start = time.time()
     conf = merge(eval_schema(), conf)
     parse_baselines(conf["eval"]["baselines"])  # fail fast on a bad spec
@@ -554,6 +559,10 @@ def run_eval(
     objects, held = held_out_objects(records, conf["eval"]["test_ids"], model.card)
     datasets = render_test_sets(meshes, objects, conf, progress)
     result, _ = evaluate_model(model, datasets, conf, progress)
+    if draw > 0:
+        from adapt.evaluation.pictures import draw_rendered_pairs
+
+        draw_rendered_pairs(model, datasets, conf, out / "matches", draw)
     results = {
         "format": RESULTS_FORMAT,
         "version": RESULTS_VERSION,

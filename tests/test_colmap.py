@@ -1,0 +1,175 @@
+"""COLMAP text models: the writer of renders (synth), the reader (adapt), pixel and pose
+conventions, undistortion, pair picking, and `adapt eval --photos` end to end."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from adapt.cli import main
+from adapt.colmap import ColmapCamera, ColmapError, find_models, pick_pairs, read_model, undistort
+from synth.cameras import rotation_angle_deg
+from synth.colmap import (
+    COLMAP_PIXEL_OFFSET,
+    ColmapView,
+    quaternion_to_rotation,
+    rotation_to_quaternion,
+    write_colmap_model,
+)
+from synth.dataset import PairDataset
+
+RENDER = ["--pairs-per-mesh", "3", "--baseline", "easy", "--quiet", "render.camera.width=192",
+          "render.camera.height=144", "render.min_correspondences=300"]  # fmt: skip
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_quaternion_round_trip(seed):
+    rng = np.random.default_rng(seed)
+    R = random_rotation(rng)
+    if seed == 0:  # 180 deg about x: the trace branch would divide by ~0
+        R = np.diag([1.0, -1.0, -1.0])
+    q = rotation_to_quaternion(R)
+    assert q[0] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
+    assert np.allclose(quaternion_to_rotation(q), R, atol=1e-12)
+
+
+def test_quaternion_matches_colmap_convention():
+    """COLMAP's example: a 90 deg rotation about z is (w, x, y, z) = (cos 45, 0, 0, sin 45)."""
+    Rz = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    assert np.allclose(rotation_to_quaternion(Rz), [np.sqrt(0.5), 0, 0, np.sqrt(0.5)])
+
+
+def test_principal_point_half_pixel(tmp_path):
+    """A point on the optical axis lands at our (cx, cy) and at COLMAP's (cx + 0.5, cy + 0.5)."""
+    K = np.array([[100.0, 0, 95.5], [0, 100.0, 71.5], [0, 0, 1]])  # centre of a 192 x 144 image
+    img = tmp_path / "a.png"
+    cv2.imwrite(str(img), np.zeros((144, 192, 3), np.uint8))
+    write_colmap_model(tmp_path / "m", [ColmapView("a.png", img, 192, 144, K, np.eye(4))])
+    params = (tmp_path / "m" / "cameras.txt").read_text().splitlines()[-1].split()[4:]
+    assert [float(x) for x in params] == [100.0, 100.0, 96.0, 72.0]  # COLMAP: the image centre
+    assert COLMAP_PIXEL_OFFSET == 0.5
+    back = read_model(tmp_path / "m")
+    assert np.array_equal(back.camera(back.images[0]).K, K)
+
+
+def test_opencv_camera_is_undistorted():
+    """An image distorted by an OPENCV camera comes back to the pinhole image of the same K."""
+    w, h = 160, 120
+    cam = ColmapCamera(1, "OPENCV", w, h, np.array([150, 150, 80, 60, -0.2, 0.05, 1e-3, -1e-3]))
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    pinhole = np.dstack([xs * 255 / w, ys * 255 / h, np.full_like(xs, 128)]).astype(np.uint8)
+    # Distorted pixel -> where it sits in the pinhole image (OpenCV's model, our pixel centres).
+    pts = np.stack([xs.ravel(), ys.ravel()], -1)[:, None].astype(np.float64)
+    und = cv2.undistortPoints(pts, cam.K, cam.distortion, P=cam.K).reshape(h, w, 2)
+    distorted = cv2.remap(pinhole, und[..., 0].astype(np.float32), und[..., 1].astype(np.float32),
+                          cv2.INTER_LINEAR)  # fmt: skip
+    assert np.abs(distorted.astype(int) - pinhole).max() > 10  # the distortion is visible
+    back = undistort(distorted, cam)
+    inner = (slice(20, h - 20), slice(20, w - 20))
+    assert np.median(np.abs(back[inner].astype(int) - pinhole[inner])) <= 1
+    pin = ColmapCamera(2, "PINHOLE", w, h, np.array([150, 150, 80.5, 60.5]))
+    assert undistort(distorted, pin) is distorted
+
+
+def test_unsupported_model_and_missing_model(tmp_path):
+    (tmp_path / "cameras.txt").write_text("1 FULL_OPENCV 10 10 1 1 1 1 0 0 0 0 0 0 0 0\n")
+    (tmp_path / "images.txt").write_text("")
+    (tmp_path / "images").mkdir()
+    with pytest.raises(ColmapError, match="image_undistorter"):
+        read_model(tmp_path)
+    with pytest.raises(ColmapError, match="model_converter"):
+        find_models(tmp_path / "images")
+
+
+@pytest.fixture(scope="module")
+def rendered(demo_meshes, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("colmap_renders")
+    meshes = out / "meshes"
+    for folder in sorted(p.parent for p in Path(demo_meshes).rglob("model.obj"))[:2]:
+        shutil.copytree(folder, meshes / folder.relative_to(demo_meshes))
+    assert main(["render", "--meshes", str(meshes), "--out", str(out / "pairs"), "--colmap",
+                 *RENDER]) == 0  # fmt: skip
+    return out / "pairs"
+
+
+def test_render_poses_come_back(rendered):
+    ds = PairDataset(rendered)
+    models = find_models(rendered / "colmap")
+    assert sorted(models) == ds.mesh_ids()
+    for rec in ds.records:
+        model = read_model(models[rec.mesh_id])
+        by_name = {im.name: im for im in model.images}
+        for v in (0, 1):
+            im = by_name[f"{rec.index:04d}_{v}.png"]
+            assert np.allclose(im.T_world_cam, rec.T_world_cam(v), rtol=0, atol=1e-12)
+            assert np.allclose(model.camera(im).K, rec.K(v), rtol=0, atol=1e-12)
+            assert im.path.read_bytes() == (rendered / rec.files[f"image{v}"]).read_bytes()
+
+
+def test_pick_pairs_by_rotation(rendered):
+    model = read_model(find_models(rendered / "colmap")[PairDataset(rendered).mesh_ids()[0]])
+    easy = pick_pairs(model, (15.0, 45.0), 100, np.random.default_rng(0))
+    assert easy and all(15 <= a <= 45 and i < j for i, j, a in easy)
+    i, j, a = easy[0]
+    R0, R1 = model.images[i].T_world_cam[:3, :3], model.images[j].T_world_cam[:3, :3]
+    assert abs(rotation_angle_deg(R1.T @ R0) - a) < 1e-9
+    two = pick_pairs(model, (15.0, 45.0), 2, np.random.default_rng(0))
+    assert len(two) == min(2, len(easy)) and set(two) <= set(easy)
+    assert two == pick_pairs(model, (15.0, 45.0), 2, np.random.default_rng(0))
+
+
+def test_eval_photos_matches_rendered_eval(rendered, tmp_path, capsys):
+    """`adapt eval --photos` on the COLMAP models of renders scores a render's own pair (its two
+    views) exactly as the rendered-pair evaluation does."""
+    from adapt.data import FrozenFeatures, MatchingPairs
+    from adapt.evaluation.evaluate import evaluate_pairs, mnn_fn
+
+    out = tmp_path / "photos"
+    args = ["eval", "--photos", str(rendered / "colmap"), "--ckpt", "sift+mnn", "--out", str(out),
+            "--quiet", "--baseline", "easy", "--pairs-per-object", "50", "--draw", "1",
+            f"data.cache_dir={tmp_path / 'cache'}", "features.extractor.max_keypoints=256"]  # fmt: skip
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    res = json.loads((out / "results.json").read_text())
+    assert res["background"]["kind"] == "photos" and "acc@10" in res["summary"]["subsets"]["easy"]
+    assert res["summary"]["all"]["precision"] is None  # no depth: undefined, not 0
+    assert (out / "matches" / "easy_01.png").is_file() and "pictures:" in printed
+    rows = {r["pair_id"]: r for r in res["pairs"]}
+
+    ds = PairDataset(rendered)
+    feats = FrozenFeatures({"extractor": {"name": "sift", "max_keypoints": 256}, "cache_dir": None})
+    ref = evaluate_pairs(MatchingPairs([ds], feats), mnn_fn(None), progress=False)
+    compared = 0
+    for r in ref.pairs:
+        idx = r["pair_id"].rsplit("/", 1)[1]
+        key = f"{r['mesh_id']}/{idx}_0.png+{idx}_1.png"
+        if key in rows:
+            compared += 1
+            assert rows[key]["rot_err"] == pytest.approx(r["rot_err"], abs=1e-6)
+            assert rows[key]["n_matches"] == r["n_matches"]
+    assert compared >= 2
+
+
+def test_eval_needs_meshes_or_photos(tmp_path, capsys):
+    assert main(["eval", "--ckpt", "sift+mnn", "--out", str(tmp_path)]) == 2
+    assert "--photos" in capsys.readouterr().err
