@@ -147,7 +147,8 @@ def test_eval_photos_matches_rendered_eval(rendered, tmp_path, capsys):
     out = tmp_path / "photos"
     args = ["eval", "--photos", str(rendered / "colmap"), "--ckpt", "sift+mnn", "--out", str(out),
             "--quiet", "--baseline", "easy", "--pairs-per-object", "50", "--draw", "1",
-            f"data.cache_dir={tmp_path / 'cache'}", "features.extractor.max_keypoints=256"]  # fmt: skip
+            f"data.cache_dir={tmp_path / 'cache'}",
+            "features.extractor.max_keypoints=256"]  # fmt: skip
     assert main(args) == 0
     printed = capsys.readouterr().out
     res = json.loads((out / "results.json").read_text())
