@@ -192,6 +192,7 @@ def evaluate(
     photos: str | Path | None = None,
     recipe: str | None = "quick",
     progress: bool = True,
+    draw: int = 0,
     **overrides: Any,
 ) -> dict[str, Any]:
     """``adapt eval`` from Python on rendered held-out objects (``meshes``) or on posed photos
@@ -199,6 +200,7 @@ def evaluate(
 
     Args:
         ckpt: checkpoint folder, matcher name (zero-shot) or baseline (``sift+mnn``).
+        draw: pictures of the first ``draw`` pairs per subset in ``out/matches/``.
         **overrides: recipe keys, as sections (``eval={"pairs_per_object": 5}``) or dotted keys.
     """
     from adapt.evaluation.run import run_eval
@@ -209,5 +211,5 @@ def evaluate(
     if photos is not None:
         from adapt.evaluation.photos import run_photo_eval
 
-        return run_photo_eval(photos, str(ckpt), conf, out, progress=progress)
-    return run_eval(meshes, str(ckpt), conf, out, progress=progress)
+        return run_photo_eval(photos, str(ckpt), conf, out, progress, draw)
+    return run_eval(meshes, str(ckpt), conf, out, progress, draw)

@@ -14,7 +14,9 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import sys
 import time
+import types
 from pathlib import Path
 from typing import Any
 
@@ -356,3 +358,16 @@ def run_finetune(
     summary["out"] = str(out)
     summary["seconds"] = time.time() - start
     return summary
+
+
+class _CallableModule(types.ModuleType):
+    """``adapt.finetune`` names this module and the API function :func:`adapt.api.finetune`
+    (importing a submodule rebinds the package's attribute to it), so the module calls it."""
+
+    def __call__(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
+        from adapt.api import finetune
+
+        return finetune(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule
