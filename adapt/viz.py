@@ -1,7 +1,9 @@
 """Pictures of matches: side by side, lines between matched keypoints.
 
 With ground truth, correct matches are drawn green and wrong ones red (as in the report's
-``matches_*.png``); without it, lines are coloured by position for legibility.
+``matches_*.png``); without it, lines are coloured by position for legibility. After RANSAC
+(:func:`draw_pose_matches`), inliers are green and outliers red, with the pose error in a title
+band above the pair.
 """
 
 from __future__ import annotations
@@ -116,8 +118,25 @@ def draw_pose_matches(
     """Matches after RANSAC: inliers green, outliers red (all red when no pose was found), the
     counts and the rotation error (deg, None = unknown) in the title; writes ``out`` (PNG)."""
     correct = np.zeros(len(points0), bool) if inliers is None else np.asarray(inliers, bool)
-    title = pose_title(label, len(points0), inliers, rot_err)
-    return draw_matches(image0, image1, points0, points1, out, correct, title)
+    canvas = match_canvas(image0, image1, points0, points1, correct)
+    canvas = with_title_band(canvas, pose_title(label, len(points0), inliers, rot_err))
+    out = Path(out)
+    atomic_write_bytes(out, encode_png(canvas))
+    return out
+
+
+def with_title_band(canvas: np.ndarray, title: str, max_scale: float = 0.6) -> np.ndarray:
+    """``canvas`` below a black band holding ``title`` in white, the text shrunk (down from
+    ``max_scale``) until it fits the width, so that small renders keep a readable title."""
+    font, thickness, margin = cv2.FONT_HERSHEY_SIMPLEX, 1, 6
+    width = canvas.shape[1] - 2 * margin
+    (w, h), base = cv2.getTextSize(title, font, max_scale, thickness)
+    scale = max_scale * min(1.0, width / max(w, 1))
+    (w, h), base = cv2.getTextSize(title, font, scale, thickness)
+    band = np.zeros((h + base + 2 * margin, canvas.shape[1], 3), np.uint8)
+    cv2.putText(band, title, (margin, margin + h), font, scale, (255, 255, 255), thickness,
+                cv2.LINE_AA)  # fmt: skip
+    return np.concatenate([band, canvas], 0)
 
 
 def epipolar_inliers(points0: np.ndarray, points1: np.ndarray, th_px: float) -> np.ndarray | None:

@@ -105,7 +105,7 @@ def test_match_command_draws_inliers(trained, tmp_path, capsys):
                  "--out", str(out)]) == 0  # fmt: skip
     printed = capsys.readouterr().out
     assert "matches" in printed and ("inliers" in printed or "no epipolar model" in printed)
-    assert read_image(out).shape[0] == read_image(img).shape[0]
+    assert read_image(out).shape[0] > read_image(img).shape[0]  # the pair below a title band
 
 
 def test_pose_pictures_colour_inliers_and_outliers(tmp_path):
