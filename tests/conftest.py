@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 
 from synth.procedural import write_demo_meshes
 
@@ -27,3 +28,12 @@ def shared_meshes() -> Path:
     if not SHARED_MESHES.is_dir():
         pytest.skip(f"real meshes not available ({SHARED_MESHES} is absent)")
     return SHARED_MESHES
+
+
+@pytest.fixture(scope="module")
+def single_thread():
+    """One torch thread for a module's tests (matching is small; the suite shares 2 cores)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -4,12 +4,10 @@ pictures of `adapt match` / `adapt eval --draw` (RANSAC inliers green, outliers 
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 import adapt
 from adapt.cli import main
@@ -26,20 +24,12 @@ TINY = {
 }  # fmt: skip
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 @pytest.fixture(scope="module")
-def meshes(demo_meshes, tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("api_meshes")
-    for folder in sorted(p.parent for p in Path(demo_meshes).rglob("model.obj"))[:3]:
-        shutil.copytree(folder, root / folder.relative_to(demo_meshes))
-    return root
+def meshes(demo_meshes) -> Path:
+    return demo_meshes  # read only: 1 training, 1 validation and 2 test objects
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import torch
 
 from adapt.cli import main
 from adapt.colmap import ColmapCamera, ColmapError, find_models, pick_pairs, read_model, undistort
@@ -28,12 +27,7 @@ RENDER = ["--pairs-per-mesh", "3", "--baseline", "easy", "--quiet", "render.came
           "render.camera.height=144", "render.min_correspondences=300"]  # fmt: skip
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:

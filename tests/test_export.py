@@ -22,12 +22,7 @@ FEATURES = {"extractor": {"name": "aliked", "model": "aliked-n16", "max_keypoint
 BASE_OMNIGLUE = Path(__file__).resolve().parents[1] / "checkpoints" / "base" / "omniglue"
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 @pytest.fixture(scope="module")

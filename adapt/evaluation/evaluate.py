@@ -25,7 +25,7 @@ from adapt.evaluation.metrics import (
     pose_error_deg,
     rotation_error_deg,
 )
-from adapt.evaluation.pose import PoseEstimator
+from adapt.evaluation.pose import PoseEstimator, PoseResult
 from synth.cameras import BASELINES
 
 THRESHOLDS = (5, 10, 20)
@@ -105,6 +105,27 @@ class EvalResult:
         return {k: self.summary(v) for k, v in sorted(groups.items())}
 
 
+def pose_outcome(pose: PoseResult | None, T_1_0: np.ndarray, n_matches: int) -> dict[str, Any]:
+    """The pose fields of a per-pair row: ``rot_err``, ``trans_err``, ``max_err`` (deg, inf
+    when ``pose`` is None), ``failed``, ``near_identity``, ``n_matches``, ``n_inliers``.
+
+    Args:
+        pose: the estimate (None: failed); T_1_0: 4 x 4 true relative pose; n_matches: the
+            matches the estimate was given.
+    """
+    R = None if pose is None else pose.R
+    err = pose_error_deg(R, None if pose is None else pose.t, T_1_0)
+    return {
+        "rot_err": err["rot"],
+        "trans_err": err["trans"],
+        "max_err": err["max"],
+        "failed": pose is None,
+        "near_identity": R is not None and rotation_error_deg(R, np.eye(3)) < 1.0,
+        "n_matches": n_matches,
+        "n_inliers": 0 if pose is None else int(pose.n_inliers),
+    }
+
+
 def evaluate_pairs(
     pairs,
     match: MatchFn,
@@ -134,9 +155,6 @@ def evaluate_pairs(
         k1 = item["keypoints1"].numpy().astype(np.float64)
         valid = m0 >= 0
         pose = estimator.estimate(k0[valid], k1[m0[valid]], rec.K(0), rec.K(1))
-        R = None if pose is None else pose.R
-        t = None if pose is None else pose.t
-        err = pose_error_deg(R, t, rec.T_1_0_matrix)
         pr = match_precision_recall(m0, item["gt_matches0"].numpy())
         result.pairs.append(
             {
@@ -145,13 +163,7 @@ def evaluate_pairs(
                 "category": rec.category,
                 "subset": subset_name(rec.baseline),
                 "angle_deg": rec.angle_deg,
-                "rot_err": err["rot"],
-                "trans_err": err["trans"],
-                "max_err": err["max"],
-                "failed": pose is None,
-                "near_identity": R is not None and rotation_error_deg(R, np.eye(3)) < 1.0,
-                "n_matches": int(valid.sum()),
-                "n_inliers": 0 if pose is None else int(pose.n_inliers),
+                **pose_outcome(pose, rec.T_1_0_matrix, int(valid.sum())),
                 "n_predicted": int(pr["n_predicted"]),
                 "n_correct": int(pr["n_correct"]),
                 "n_gt": int(pr["n_gt"]),

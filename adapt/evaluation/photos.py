@@ -23,8 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from adapt.evaluation.evaluate import subset_name
-from adapt.evaluation.metrics import pose_error_deg, rotation_error_deg
+from adapt.evaluation.evaluate import pose_outcome, subset_name
 from adapt.evaluation.pose import PoseEstimator
 from adapt.evaluation.run import (
     RESULTS_FORMAT,
@@ -135,9 +134,7 @@ def run_photo_eval(
                 valid = m0 >= 0
                 p0, p1 = k0[valid], k1[m0[valid]]
                 pose = estimator.estimate(p0, p1, v0["K"], v1["K"])
-                R = None if pose is None else pose.R
                 T_1_0 = relative_pose(colmap.images[i].T_world_cam, colmap.images[j].T_world_cam)
-                err = pose_error_deg(R, None if pose is None else pose.t, T_1_0)
                 names = (colmap.images[i].name, colmap.images[j].name)
                 row = {
                     "pair_id": f"{obj}/{names[0]}+{names[1]}",
@@ -145,13 +142,7 @@ def run_photo_eval(
                     "category": obj,
                     "subset": subset,
                     "angle_deg": angle,
-                    "rot_err": err["rot"],
-                    "trans_err": err["trans"],
-                    "max_err": err["max"],
-                    "failed": pose is None,
-                    "near_identity": R is not None and rotation_error_deg(R, np.eye(3)) < 1.0,
-                    "n_matches": int(valid.sum()),
-                    "n_inliers": 0 if pose is None else int(pose.n_inliers),
+                    **pose_outcome(pose, T_1_0, int(valid.sum())),
                     # no depth, no GT matches: precision/recall undefined (summaries show "-")
                     "n_predicted": 0,
                     "n_correct": 0,
@@ -163,7 +154,7 @@ def run_photo_eval(
                     inliers = None if pose is None else pose.inliers
                     path = out / "matches" / f"{subset}_{drawn[subset]:02d}.png"
                     label = f"{obj} {names[0]}-{names[1]}"
-                    draw_pose_matches(v0["image"], v1["image"], p0, p1, inliers, err["rot"],
+                    draw_pose_matches(v0["image"], v1["image"], p0, p1, inliers, row["rot_err"],
                                       path, label)  # fmt: skip
     if not rows:
         raise EvalError(

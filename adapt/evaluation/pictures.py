@@ -13,8 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from adapt.evaluation.evaluate import subset_name
-from adapt.evaluation.metrics import pose_error_deg
+from adapt.evaluation.evaluate import pose_outcome, subset_name
 from adapt.evaluation.pose import PoseEstimator
 
 
@@ -43,8 +42,7 @@ def draw_rendered_pairs(
         p0 = item["keypoints0"].numpy().astype(np.float64)[valid]
         p1 = item["keypoints1"].numpy().astype(np.float64)[m0[valid]]
         pose = estimator.estimate(p0, p1, rec.K(0), rec.K(1))
-        err = pose_error_deg(None if pose is None else pose.R, None if pose is None else pose.t,
-                             rec.T_1_0_matrix)  # fmt: skip
+        rot_err = pose_outcome(pose, rec.T_1_0_matrix, len(p0))["rot_err"]
         path = Path(out) / f"{subset}_{counts[subset]:02d}.png"
         files.append(
             draw_pose_matches(
@@ -53,7 +51,7 @@ def draw_rendered_pairs(
                 p0,
                 p1,
                 None if pose is None else pose.inliers,
-                err["rot"],
+                rot_err,
                 path,
                 f"{rec.pair_id} ({rec.angle_deg:.0f} deg)",
             )  # fmt: skip
