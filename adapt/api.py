@@ -134,7 +134,7 @@ def load(
     model = pipe.matcher
     chosen = {"depth_confidence", "width_confidence"} & set(matcher_conf)
     if card["matcher"]["name"] == "lightglue" and not chosen:
-        run_with, why = lightglue_run_settings(model)
+        run_with, why = lightglue_run_settings(model, card)
         model.set_confidence(run_with["depth_confidence"], run_with["width_confidence"])
         settings = {**run_with, "why": why}
     return Matcher(pipe, settings)

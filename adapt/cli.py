@@ -213,6 +213,20 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_confidence(args: argparse.Namespace) -> int:
+    from adapt.confidence import train_confidence
+
+    conf = {k: v for k, v in (("steps", args.steps), ("lr", args.lr)) if v is not None}
+    entry = train_confidence(args.ckpt, args.meshes, args.out, conf, progress=not args.quiet)
+    print(
+        f"confidence heads: {entry['steps']} steps, loss {entry['loss_first']:.3f} -> "
+        f"{entry['loss_last']:.3f}, right on {entry['accuracy_before']:.1f} -> "
+        f"{entry['accuracy_after']:.1f} % of validation keypoints"
+    )
+    print(f"checkpoint: {args.out}/best.safetensors (card: {args.out}/card.json)")
+    return 0
+
+
 def _cmd_weights(args: argparse.Namespace) -> int:
     from adapt.weights import format_weights_table, weights_table
 
@@ -476,6 +490,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output file (.pth or .safetensors)")
     p.add_argument("--which", default="best", help="best | last")
     p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser(
+        "confidence",
+        help="train a fine-tuned LightGlue's confidence heads (early exit, point pruning)",
+        description="Train only token_confidence of a LightGlue checkpoint on its own training "
+        "pairs (LightGlue's BCE on 'this layer predicts what the last one does', detached "
+        "inputs); writes a new checkpoint folder whose exports keep early exit and pruning on.",
+    )
+    p.add_argument("ckpt", help="fine-tuned LightGlue checkpoint folder")
+    p.add_argument("--meshes", required=True, help="the mesh folder it was fine-tuned on")
+    p.add_argument("--out", required=True, help="new checkpoint folder")
+    p.add_argument("--steps", type=int, default=None, help="training steps (default 300)")
+    p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_confidence)
 
     p = sub.add_parser("weights", help="list every weight file and where it resolves")
     p.set_defaults(func=_cmd_weights)

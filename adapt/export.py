@@ -100,12 +100,16 @@ def kornia_state_dict(model: torch.nn.Module) -> dict[str, Tensor]:
     return {k[len(_NET_PREFIX) :]: v.detach().cpu().clone() for k, v in state.items()}
 
 
-def lightglue_run_settings(model: torch.nn.Module) -> tuple[dict[str, Any], str]:
+def lightglue_run_settings(
+    model: torch.nn.Module, card: dict[str, Any] | None = None
+) -> tuple[dict[str, Any], str]:
     """The settings an exported LightGlue must run with, and why (see the module docstring).
 
-    Compares the weights that feed the confidence heads with the pretrained weights the model
-    config names (``weights``, else the bundled file of its ``features``); any difference means
-    the heads are stale and both early exit and pruning are turned off.
+    Heads trained for these layers (``card["confidence_heads"]``, :mod:`adapt.confidence`) keep
+    the model's settings. Otherwise the weights that feed the confidence heads are compared with
+    the pretrained weights the model config names (``weights``, else the bundled file of its
+    ``features``); any difference means the heads are stale and both early exit and pruning are
+    turned off.
 
     Returns:
         ``({"depth_confidence", "width_confidence", "filter_threshold"}, explanation)``.
@@ -113,12 +117,28 @@ def lightglue_run_settings(model: torch.nn.Module) -> tuple[dict[str, Any], str]
     from adapt.models import get_matcher
 
     conf = dict(model.conf)
+    settings = {"filter_threshold": float(conf["filter_threshold"])}
+    trained = (card or {}).get("confidence_heads") or {}
+    if trained.get("trained"):
+        import kornia.feature
+
+        # A recipe that turned them off for stale heads (quick: -1) gets LightGlue's own values.
+        lightglue_defaults = kornia.feature.LightGlue.default_conf
+        for key in ("depth_confidence", "width_confidence"):
+            value = float(conf[key])
+            settings[key] = value if value > 0 else float(lightglue_defaults[key])
+        why = (
+            f"confidence heads: trained for these layers ({trained['steps']} steps, `adapt "
+            f"confidence`; right on {trained['accuracy_before']:.1f} -> "
+            f"{trained['accuracy_after']:.1f} % of validation keypoints), so early exit and "
+            "point pruning are on"
+        )
+        return settings, why
     reference = get_matcher("lightglue", {**conf, "pretrained": True, "guidance": "none"})
     ours, theirs = kornia_state_dict(model), kornia_state_dict(reference)
     changed = sorted(
         k for k in ours if _CONFIDENCE_INPUTS.match(k) and not torch.equal(ours[k], theirs[k])
     )
-    settings = {"filter_threshold": float(conf["filter_threshold"])}
     if changed:
         settings["depth_confidence"], settings["width_confidence"] = -1, -1
         why = (
@@ -202,7 +222,7 @@ def export_checkpoint(ckpt: str | Path, fmt: str, out: str | Path, which: str = 
         )
     state = kornia_state_dict(model)
     _check_strict_load(state, model.input_dim)
-    settings, why = lightglue_run_settings(model)
+    settings, why = lightglue_run_settings(model, card)
     torch.save(state, out)
     meta.update(
         {

@@ -37,3 +37,25 @@ def single_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+#: A fine-tuning run of seconds: 1 training + 1 validation object, 2 steps (dotted overrides).
+TINY_FINETUNE = {
+    "data.instances": 1, "data.val_instances": 1, "data.pairs.easy": 1, "data.pairs.hard": 1,
+    "data.val_pairs.easy": 1, "data.val_pairs.hard": 0, "render.camera.width": 192,
+    "render.camera.height": 144, "render.min_correspondences": 300,
+    "features.extractor.max_keypoints": 96, "data.train_keypoints": 64, "train.steps": 2,
+    "train.batch_size": 2, "train.val_every": 2, "train.num_workers": 0,
+}  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def tiny_finetune(demo_meshes, tmp_path_factory) -> tuple[Path, Path, dict, dict]:
+    """``(checkpoint folder, cache folder, summary, overrides)`` of ``adapt.finetune`` with
+    :data:`TINY_FINETUNE` on :func:`demo_meshes` (LightGlue, quick recipe)."""
+    import adapt
+
+    tmp = tmp_path_factory.mktemp("tiny_finetune")
+    overrides = {**TINY_FINETUNE, "data.cache_dir": str(tmp / "cache")}
+    summary = adapt.finetune(meshes=demo_meshes, out=tmp / "ckpt", progress=False, **overrides)
+    return tmp / "ckpt", tmp / "cache", summary, dict(TINY_FINETUNE)

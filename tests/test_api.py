@@ -15,15 +15,6 @@ from adapt.viz import GREEN, RED, draw_pose_matches, pose_title
 from synth.config import ConfigError
 from synth.dataset import read_image
 
-TINY = {
-    "data.instances": 1, "data.val_instances": 1, "data.pairs.easy": 1, "data.pairs.hard": 1,
-    "data.val_pairs.easy": 1, "data.val_pairs.hard": 0, "render.camera.width": 192,
-    "render.camera.height": 144, "render.min_correspondences": 300,
-    "features.extractor.max_keypoints": 96, "data.train_keypoints": 64, "train.steps": 2,
-    "train.batch_size": 2, "train.val_every": 2, "train.num_workers": 0,
-}  # fmt: skip
-
-
 pytestmark = pytest.mark.usefixtures("single_thread")
 
 
@@ -33,21 +24,17 @@ def meshes(demo_meshes) -> Path:
 
 
 @pytest.fixture(scope="module")
-def trained(meshes, tmp_path_factory) -> tuple[Path, Path, dict]:
-    tmp = tmp_path_factory.mktemp("api")
-    cache = tmp / "cache"
-    summary = adapt.finetune(meshes=meshes, out=tmp / "ckpt", progress=False,
-                             data={"cache_dir": str(cache)}, **TINY)  # fmt: skip
-    return tmp / "ckpt", cache, summary
+def trained(tiny_finetune) -> tuple[Path, Path, dict, dict]:
+    return tiny_finetune  # adapt.finetune(meshes=..., out=..., **dotted overrides)
 
 
 def test_finetune_from_python_uses_the_cli_config(trained):
     from adapt.recipe import build_config
 
-    ckpt, cache, summary = trained
+    ckpt, cache, summary, tiny = trained
     assert summary["steps"] == 2 and summary["out"] == str(ckpt)
     card = json.loads((ckpt / "card.json").read_text())
-    words = [f"{k}={v}" for k, v in {**TINY, "data.cache_dir": cache}.items()]
+    words = [f"{k}={v}" for k, v in {**tiny, "data.cache_dir": cache}.items()]
     cli = build_config("quick", words)  # what `adapt finetune ... key=value` builds
     assert card["steps"] == 2 and card["recipe"]["train"]["steps"] == 2
     assert {s: card["recipe"][s] for s in ("data", "render", "train")} == {
@@ -60,8 +47,8 @@ def test_unknown_override_is_an_error(meshes, tmp_path):
 
 
 def test_evaluate_from_python_equals_the_cli(trained, meshes, tmp_path, monkeypatch):
-    ckpt, cache, _ = trained
-    ev = {k: v for k, v in TINY.items() if k.startswith(("render.", "features."))}
+    ckpt, cache, _, tiny = trained
+    ev = {k: v for k, v in tiny.items() if k.startswith(("render.", "features."))}
     ev.update({"eval.pairs_per_object": 1, "data.cache_dir": str(cache)})
     drawn = []
 
@@ -88,7 +75,7 @@ def test_evaluate_from_python_equals_the_cli(trained, meshes, tmp_path, monkeypa
 
 
 def test_match_command_draws_inliers(trained, tmp_path, capsys):
-    ckpt, cache, _ = trained
+    ckpt, cache, _, _ = trained
     img = next(cache.rglob("image0.png"))
     out = tmp_path / "m.png"
     assert main(["match", str(img), str(img.with_name("image1.png")), "--ckpt", str(ckpt),

@@ -313,16 +313,19 @@ class LightGlue(BaseMatcher):
                 ),
             )
         km0, km1 = key_mask(mask0)[:, None], key_mask(mask1)[:, None]  # B x 1 x 1 x N
-        layers = []
+        layers, descriptors = [], []
         for i, layer in enumerate(net.transformers):
             d0 = layer.self_attn(d0, enc0, km0)
             d1 = layer.self_attn(d1, enc1, km1)
             d0, d1 = self._cross(layer.cross_attn, d0, d1, mask0, mask1, sel)
             if self.training or i == len(net.transformers) - 1:
                 layers.append(self._assign(net.log_assignment[i], d0, d1, mask0, mask1))
+            if self.training:  # the confidence heads' inputs (adapt.confidence)
+                descriptors.append((d0, d1))
         pred = match_outputs(layers[-1], self.conf["filter_threshold"], mask0, mask1)
         if self.training:
             pred["log_assignment_layers"] = layers
+            pred["descriptor_layers"] = descriptors
         return pred
 
     def loss(self, pred: dict[str, Any], gt: dict[str, Tensor]) -> dict[str, Tensor]:
