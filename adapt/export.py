@@ -83,7 +83,7 @@ class Export:
                 + ", ".join(f"{k}={v}" for k, v in settings.items())
             )
             lines.append(self.metadata["confidence_heads"])
-        lines.append(self.metadata["loader"])
+        lines.append(f"load: {self.metadata['loader']}")
         return "\n".join(lines)
 
 
@@ -160,15 +160,15 @@ def _loader_snippet(fmt: str, path: Path, settings: dict[str, Any], input_dim: i
     args = ", ".join(f"{k}={v}" for k, v in settings.items())
     if fmt == "kornia":
         return (
-            f"load: kornia.feature.LightGlue(features=None, input_dim={input_dim}, {args})"
+            f"kornia.feature.LightGlue(features=None, input_dim={input_dim}, {args})"
             f".load_state_dict(torch.load('{path}'), strict=True)"
         )
     if fmt == "lightglue":
         return (
-            f"load: lightglue.LightGlue(features=None, input_dim={input_dim}, {args})"
+            f"lightglue.LightGlue(features=None, input_dim={input_dim}, {args})"
             f".load_state_dict(torch.load('{path}'), strict=True)"
         )
-    return f"load: adapt.load('{path}')  (or see README, 'Take the adapted matcher home')"
+    return f"adapt.load('{path}')  (without adapt.load: README, 'Take the adapted matcher home')"
 
 
 def _check_strict_load(state: dict[str, Tensor], input_dim: int) -> None:
