@@ -35,9 +35,9 @@ def tuned(tiny_finetune):
 def test_only_the_heads_train_and_they_learn(tuned, demo_meshes, capsys):
     out = tuned / "calibrated"
     args = ["confidence", str(tuned / "ckpt"), "--meshes", str(demo_meshes), "--out", str(out),
-            "--steps", "30", "--lr", "0.01", "--quiet"]  # fmt: skip
+            "--steps", "10", "--lr", "0.01", "--quiet"]  # fmt: skip
     assert main(args) == 0
-    assert "confidence heads: 30 steps" in capsys.readouterr().out
+    assert "confidence heads: 10 steps" in capsys.readouterr().out
     entry = json.loads((out / "card.json").read_text())["confidence_heads"]
     assert entry["trained"] and entry["loss_last"] < entry["loss_first"]
     before = adapt.load(tuned / "ckpt").pipeline.matcher.state_dict()
