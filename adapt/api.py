@@ -22,7 +22,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from synth.config import deep_update
+from adapt.finetune import finetune
+
+__all__ = ["Image", "Matcher", "as_rgb", "evaluate", "finetune", "load"]
 
 #: What :func:`load` accepts as an image: a path, an ``H x W x 3`` uint8 RGB array, or a tensor
 #: (``C x H x W`` float in [0, 1], LightGlue's ``load_image`` layout, with C = 1 or 3, or
@@ -140,51 +142,6 @@ def load(
     return Matcher(pipe, settings)
 
 
-def _nested(overrides: dict[str, Any]) -> dict[str, Any]:
-    """Keyword overrides (sections or dotted keys) as one nested dict."""
-    out: dict[str, Any] = {}
-    for key, value in overrides.items():
-        parts = key.split(".")
-        node: dict[str, Any] = value
-        for p in reversed(parts[1:]):
-            node = {p: node}
-        out = deep_update(out, {parts[0]: node})
-    return out
-
-
-def _config(recipe: str | None, overrides: dict[str, Any]) -> dict[str, Any]:
-    from adapt.evaluation.run import build_eval_config, eval_schema
-    from synth.config import merge
-
-    return merge(eval_schema(), deep_update(build_eval_config(recipe), _nested(overrides)))
-
-
-def finetune(
-    meshes: str | Path,
-    out: str | Path,
-    recipe: str | None = "quick",
-    matcher: str | None = None,
-    base: str | Path | None = None,
-    resume: bool = False,
-    progress: bool = True,
-    **overrides: Any,
-) -> dict[str, Any]:
-    """``adapt finetune`` from Python; returns the training summary (``out``, ``best``, ...).
-
-    Args:
-        meshes: folder of target-domain meshes; out: checkpoint folder to write.
-        recipe: recipe name or path (the CLI's default, ``quick``); matcher: retarget the
-            recipe to another matcher (``--matcher``); base: checkpoint to start from.
-        **overrides: recipe keys, as sections (``data={"instances": 10}``) or dotted keys.
-    """
-    from adapt.finetune import for_matcher, run_finetune
-
-    conf = _config(recipe, overrides)
-    if matcher is not None:
-        conf = for_matcher(conf, matcher)
-    return run_finetune(meshes, conf, out, base=base, resume=resume, progress=progress)
-
-
 def evaluate(
     ckpt: str | Path,
     out: str | Path,
@@ -204,10 +161,11 @@ def evaluate(
         **overrides: recipe keys, as sections (``eval={"pairs_per_object": 5}``) or dotted keys.
     """
     from adapt.evaluation.run import run_eval
+    from adapt.recipe import config_with
 
     if (meshes is None) == (photos is None):
         raise ValueError("pass exactly one of meshes= (rendered test pairs) or photos=")
-    conf = _config(recipe, overrides)
+    conf = config_with(recipe, overrides)
     if photos is not None:
         from adapt.evaluation.photos import run_photo_eval
 

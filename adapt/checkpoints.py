@@ -11,10 +11,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 
-from adapt.data import FrozenFeatures, resolve_device
+from adapt.data import FrozenFeatures
+from adapt.device import resolve_device
 from adapt.models import BaseMatcher, get_matcher
 from adapt.training.checkpoint import load_weights, read_card
 from adapt.weights import WeightsNotFound, sha256_file
@@ -113,8 +115,14 @@ class MatchingPipeline:
     card: dict[str, Any]
     device: torch.device
 
-    def match(self, image0: np.ndarray, image1: np.ndarray) -> dict[str, np.ndarray]:
+    def match(
+        self, image0: np.ndarray, image1: np.ndarray, long_side: int | None = None
+    ) -> dict[str, np.ndarray]:
         """Match two ``H x W x 3`` uint8 RGB images.
+
+        ``long_side`` (px): an image whose longer side exceeds it is matched at that size (as
+        LightGlue's ``resize``), which bounds the memory of the features (ALIKED on a 4000 x
+        3000 photo needs >22 GB); keypoints are returned in the original pixels all the same.
 
         Returns ``keypoints0`` (N x 2), ``keypoints1`` (M x 2), ``matches0`` (N, -1 = none),
         ``scores0`` (N), the matched point arrays ``points0``/``points1`` (K x 2) and
@@ -123,7 +131,10 @@ class MatchingPipeline:
         from adapt.data import _view_tensors, collate
 
         item: dict[str, torch.Tensor] = {}
-        for i, img in enumerate((image0, image1)):
+        scales = []
+        for i, image in enumerate((image0, image1)):
+            img, scale = resize_long_side(image, long_side)
+            scales.append(scale)
             feats = self.features(img)
             item.update(_view_tensors(feats, i, (img.shape[1], img.shape[0])))
         batch = {k: v.to(self.device) for k, v in collate([item]).items()}
@@ -131,8 +142,8 @@ class MatchingPipeline:
         with torch.no_grad():
             pred = self.matcher(batch)
         m0 = pred["matches0"][0].cpu().numpy()
-        k0 = item["keypoints0"].numpy()
-        k1 = item["keypoints1"].numpy()
+        k0 = to_original_pixels(item["keypoints0"].numpy(), scales[0])
+        k1 = to_original_pixels(item["keypoints1"].numpy(), scales[1])
         valid = m0 >= 0
         return {
             "keypoints0": k0,
@@ -146,6 +157,29 @@ class MatchingPipeline:
         }
 
 
+def resize_long_side(
+    image: np.ndarray, long_side: int | None
+) -> tuple[np.ndarray, tuple[float, float]]:
+    """``image`` (H x W x C) shrunk so that its longer side is at most ``long_side`` px (None or
+    0: unchanged; never enlarged), and the ``(sx, sy)`` factors new size / old size."""
+    h, w = image.shape[:2]
+    if not long_side or max(h, w) <= long_side:
+        return image, (1.0, 1.0)
+    f = long_side / max(h, w)
+    nw, nh = max(1, round(w * f)), max(1, round(h * f))
+    out = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+    return out, (nw / w, nh / h)
+
+
+def to_original_pixels(points: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
+    """``N x 2`` points of an image resized by ``scale`` = (sx, sy) back to the original
+    pixels; with pixel centres at integers, ``x = (x' + 0.5) / sx - 0.5``."""
+    if scale == (1.0, 1.0):
+        return points
+    s = np.asarray(scale, dtype=np.float64)
+    return ((points.astype(np.float64) + 0.5) / s - 0.5).astype(points.dtype)
+
+
 def build_matcher(card: dict[str, Any]) -> BaseMatcher:
     conf = dict(card["matcher"]["conf"])
     if card["matcher"]["name"] == "lightglue":
@@ -153,10 +187,19 @@ def build_matcher(card: dict[str, Any]) -> BaseMatcher:
     return get_matcher(card["matcher"]["name"], conf)
 
 
+def apply_operating_point(matcher: BaseMatcher, card: dict[str, Any]) -> None:
+    """Run ``matcher`` at the threshold its card chose on validation (``operating_point``), if
+    the card has one."""
+    chosen = (card.get("operating_point") or {}).get("match_threshold")
+    if chosen is not None:
+        matcher.set_filter_threshold(chosen)
+
+
 def load_pipeline(
     ckpt: str | Path, which: str = "best", device: str = "auto", cache_dir: str | None = None
 ) -> MatchingPipeline:
-    """Rebuild the features and matcher of a checkpoint folder and load its weights."""
+    """Rebuild the features and matcher of a checkpoint folder and load its weights; the
+    matcher runs at the threshold its card chose on validation (``operating_point``), if any."""
     return build_pipeline(checkpoint_card(ckpt), checkpoint_weights(ckpt, which), device, cache_dir)
 
 
@@ -167,8 +210,9 @@ def build_pipeline(
     cache_dir: str | None = None,
     matcher_conf: dict[str, Any] | None = None,
 ) -> MatchingPipeline:
-    """The features and matcher that ``card`` describes, with ``weights`` loaded strictly;
-    ``matcher_conf`` overrides entries of the card's matcher config (e.g. ``filter_threshold``)."""
+    """The features and matcher that ``card`` describes, with ``weights`` loaded strictly and
+    the card's validated threshold applied (:func:`apply_operating_point`); ``matcher_conf``
+    overrides entries of the card's matcher config (its ``filter_threshold`` wins over both)."""
     fconf = dict(card["features"])
     fconf["device"] = device
     if cache_dir is not None:
@@ -179,5 +223,7 @@ def build_pipeline(
         card["matcher"]["conf"] = {**card["matcher"]["conf"], **matcher_conf}
     matcher = build_matcher(card)
     load_weights(weights, matcher, strict=True)
+    if "filter_threshold" not in (matcher_conf or {}):
+        apply_operating_point(matcher, card)
     dev = resolve_device(device)
     return MatchingPipeline(features, matcher.to(dev).eval(), card, dev)

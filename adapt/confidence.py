@@ -155,6 +155,7 @@ def train_confidence(
         "seconds": round(time.time() - start, 1),
     }
     model.eval()
+    out.mkdir(parents=True, exist_ok=True)
     save_weights(out / "best.safetensors", model.state_dict())
     new_card = copy.deepcopy(card)
     new_card["confidence_heads"] = entry

@@ -32,7 +32,12 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from adapt.checkpoints import build_matcher, checkpoint_card, checkpoint_weights
+from adapt.checkpoints import (
+    apply_operating_point,
+    build_matcher,
+    checkpoint_card,
+    checkpoint_weights,
+)
 from adapt.training.checkpoint import load_weights, save_weights
 from adapt.weights import sha256_file
 
@@ -196,6 +201,7 @@ def export_checkpoint(ckpt: str | Path, fmt: str, out: str | Path, which: str = 
     name = card["matcher"]["name"]
     model = build_matcher(card)
     load_weights(weights, model, strict=True)
+    apply_operating_point(model, card)  # the threshold chosen on validation, as adapt match runs
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     source = {"checkpoint": str(ckpt), "weights": str(weights), "sha256": sha256_file(weights)}

@@ -11,8 +11,6 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import sys
 import time
@@ -26,60 +24,30 @@ from adapt.checkpoints import (
     CheckpointMismatch,
     card_core,
     checkpoint_card,
+    checkpoint_weights,
     default_base,
     load_base,
 )
-from adapt.data import FrozenFeatures, MatchingPairs, collate, resolve_device
+from adapt.data import FrozenFeatures, MatchingPairs, collate, render_sets
+from adapt.device import resolve_device
 from adapt.evaluation.evaluate import EvalResult, evaluate_pairs, matcher_fn
+from adapt.evaluation.operating_point import choose_match_threshold
 from adapt.evaluation.pose import PoseEstimator
 from adapt.models import MATCHERS, get_matcher
-from adapt.recipe import recipe_schema
-from adapt.training import Trainer
-from synth.cameras import parse_baseline
-from synth.config import ConfigError, merge
-from synth.dataset import PairDataset
+from adapt.protocol import Protocol, make_protocol, scored_pairs_spec
+from adapt.recipe import VAL_SEED_OFFSET, config_with, recipe_checks, recipe_schema
+from adapt.training import Trainer, load_weights, read_card
+from adapt.training.checkpoint import write_card
+from synth.config import ConfigError, check_values, merge
 from synth.gt import KeypointLabeler
 from synth.meshes import MeshError, MeshRecord, load_mesh, scan_meshes
-from synth.pipeline import DEFAULT_RENDER_CONF, run_render
+from synth.outputs import check_output_dir
 
 log = logging.getLogger("adapt.finetune")
-
-DATA_DEFAULTS: dict[str, Any] = {
-    "instances": 10,  # training instances (objects) drawn from --meshes
-    "category": None,  # only objects of this category (train and validation)
-    "train_ids": None,  # explicit training mesh ids (overrides instances/seed)
-    "val_instances": 5,  # held-out validation objects drawn from the rest
-    "val_ids": None,  # explicit validation mesh ids
-    "exclude_ids": None,  # never used (e.g. the test objects of an evaluation)
-    "seed": 0,  # instance selection
-    "pairs": {"easy": 10, "hard": 10},  # training pairs per instance, per baseline
-    "val_pairs": {"easy": 3, "hard": 3},  # validation pairs per instance, per baseline
-    "cache_dir": "cache",  # renders/ and features/ live here
-    "train_keypoints": None,  # train on the top-k of the extracted keypoints (None: all)
-}
 
 
 class FinetuneError(RuntimeError):
     """Bad input detected before any long work."""
-
-
-def finetune_schema() -> dict[str, Any]:
-    return {
-        "data": DATA_DEFAULTS,
-        "render": DEFAULT_RENDER_CONF,
-        # cache_dir None: features go to data.cache_dir/features with the renders.
-        "features": {
-            **FrozenFeatures.default_conf,
-            # open: each extractor / guidance model checks its own keys when it is built
-            "extractor": {"__open__": True, **FrozenFeatures.default_conf["extractor"]},
-            "guidance": {"__open__": True, **FrozenFeatures.default_conf["guidance"]},
-            "cache_dir": None,
-        },
-        "labels": KeypointLabeler.default_conf,
-        "matcher": {"__open__": True, "name": "lightglue"},
-        "train": {**Trainer.default_conf, "best_metric": "acc_mean", "best_mode": "max"},
-        "eval": {"pose": PoseEstimator.default_conf},
-    }
 
 
 def for_matcher(conf: dict[str, Any], name: str) -> dict[str, Any]:
@@ -127,7 +95,8 @@ def select_instances(
             raise FinetuneError(f"--instances must be >= 1, got {n}")
         if n > len(shuffled):
             raise FinetuneError(
-                f"--instances {n} but only {len(shuffled)} meshes are available under --meshes"
+                f"data.instances={n} (--instances) but only {len(shuffled)} loadable meshes are "
+                "available under --meshes"
                 + (f" in category {data['category']!r}" if data["category"] else "")
             )
         train = shuffled[:n]
@@ -139,7 +108,21 @@ def select_instances(
             raise FinetuneError(f"validation ids overlap the training ids: {sorted(clash)[:5]}")
     else:
         rest = [r for r in shuffled if r.mesh_id not in train_set]
-        val = rest[: int(data["val_instances"])]
+        wanted = int(data["val_instances"])
+        val = rest[:wanted]
+        if wanted and not val:
+            raise FinetuneError(
+                f"data.instances={len(train)} uses all {len(shuffled)} available meshes, so none "
+                f"is left for validation (data.val_instances={wanted}). Lower data.instances "
+                "(--instances), add meshes, or set data.val_instances=0 to train without "
+                "validation"
+            )
+        if len(val) < wanted:
+            log.warning("only %d of data.val_instances=%d validation objects are left after "
+                        "the %d training objects", len(val), wanted, len(train))  # fmt: skip
+    if not val:
+        log.warning("no validation objects (data.val_instances=0): the 'best' checkpoint is "
+                    "chosen by training loss")  # fmt: skip
     return train, val
 
 
@@ -156,39 +139,6 @@ def check_loadable(records: list[MeshRecord]) -> tuple[list[MeshRecord], dict[st
 
 
 # ----------------------------------------------------------------------------- rendering
-def render_dir(cache: Path, meshes: Path, render_conf: dict) -> Path:
-    key = json.dumps({"meshes": str(meshes.resolve()), "render": render_conf}, sort_keys=True)
-    return cache / "renders" / hashlib.sha256(key.encode()).hexdigest()[:16]
-
-
-def render_sets(
-    meshes: Path,
-    objects: list[MeshRecord],
-    render: dict,
-    pairs: dict[str, int],
-    cache: Path,
-    progress: bool,
-    seed_offset: int = 0,
-) -> list[PairDataset]:
-    """Render ``pairs[baseline]`` pairs per object for each baseline; one dataset each."""
-    out = []
-    ids = [r.mesh_id for r in objects]
-    for baseline, count in pairs.items():
-        if not count:
-            continue
-        conf = merge(DEFAULT_RENDER_CONF, render)
-        conf["pairs_per_mesh"] = int(count)
-        conf["camera"]["baseline"] = list(parse_baseline(baseline))
-        conf["seed"] = int(conf["seed"]) + seed_offset
-        folder = render_dir(cache, meshes, conf)
-        summary = run_render(meshes, folder, conf, progress=progress, mesh_ids=ids)
-        if summary.failed_pairs:
-            log.warning("%d pairs could not be rendered: %s", len(summary.failed_pairs),
-                        summary.failed_pairs[:3])  # fmt: skip
-        out.append(PairDataset(folder, mesh_ids=ids))
-    return out
-
-
 # ----------------------------------------------------------------------------- validation
 def pose_validation(pairs: MatchingPairs, estimator: PoseEstimator, device, progress: bool):
     """``validate(model)`` for the trainer: pose accuracy on the validation pairs."""
@@ -222,7 +172,7 @@ class FinetuneJob:
         resume: bool = False,
         progress: bool = True,
     ):
-        self.conf = conf = merge(recipe_schema(), conf)
+        self.conf = conf = check_values(merge(recipe_schema(), conf), recipe_checks())
         self.meshes, self.out = Path(meshes), Path(out)
         self.resume, self.progress = resume, progress
         data = conf["data"]
@@ -245,13 +195,9 @@ class FinetuneJob:
                     f"--base {base} is a {base_name or 'unknown'} checkpoint, not {name}; pass "
                     f"a {name} checkpoint or --matcher {base_name}"
                 )
-        try:
-            self.out.mkdir(parents=True, exist_ok=True)
-            probe = self.out / ".write-test"
-            probe.write_text("")
-            probe.unlink()
-        except OSError as e:
-            raise FinetuneError(f"cannot write to --out {self.out}: {e}") from e
+        # Checked, not created: a run that fails a later check leaves no empty --out behind.
+        check_output_dir(self.out, "--out")
+        check_output_dir(data["cache_dir"], "data.cache_dir")
         if not resume and (self.out / "checkpoint.json").exists():
             raise FinetuneError(
                 f"{self.out} already holds a run; pass --resume or choose another --out"
@@ -297,7 +243,7 @@ class FinetuneJob:
             # Other seeds than training, so validation never sees a training view.
             val_sets = render_sets(
                 self.meshes, self.val_objs, conf["render"], data["val_pairs"], cache,
-                self.progress, seed_offset=1000,
+                self.progress, seed_offset=VAL_SEED_OFFSET,
             )  # fmt: skip
         labeler = KeypointLabeler(conf["labels"])
         self.train_pairs = MatchingPairs(
@@ -322,7 +268,21 @@ class FinetuneJob:
             },
             "pairs": {"train": len(self.train_pairs or []), "val": len(self.val_pairs or [])},
             "skipped_meshes": self.skipped,
+            "protocol": self.validation_protocol().to_json(),
         }
+
+    def validation_protocol(self) -> Protocol:
+        """The protocol (:mod:`adapt.protocol`) of the validation that picks ``best``."""
+        conf = self.conf
+        pose = conf["eval"]["pose"]
+        val_set = scored_pairs_spec(
+            conf["render"], list(conf["data"]["val_pairs"]), dict(conf["data"]["val_pairs"]),
+            VAL_SEED_OFFSET,
+        )  # fmt: skip
+        return make_protocol(
+            self.features.conf, self.name, self.model.conf, pose,
+            PoseEstimator(pose).backend_name, conf["labels"], val_set,
+        )  # fmt: skip
 
     def fit(self) -> dict[str, Any]:
         if self.train_pairs is None:
@@ -339,7 +299,25 @@ class FinetuneJob:
         trainer = Trainer(
             train_conf, self.model, self.train_pairs, collate, self.out, validate, self.card()
         )
-        return trainer.fit(resume=self.resume)
+        summary = trainer.fit(resume=self.resume)
+        summary["operating_point"] = self.choose_operating_point()
+        return summary
+
+    def choose_operating_point(self) -> dict[str, Any] | None:
+        """Choose the best checkpoint's match threshold on the validation pairs
+        (:func:`adapt.evaluation.operating_point.choose_match_threshold`) and write it into the
+        card as ``operating_point``, which ``adapt eval`` then uses. None without validation."""
+        if self.val_pairs is None or not len(self.val_pairs):
+            return None
+        load_weights(checkpoint_weights(self.out, "best"), self.model, strict=True)
+        chosen = choose_match_threshold(
+            self.model, self.val_pairs, self.device, PoseEstimator(self.conf["eval"]["pose"])
+        )
+        chosen["val_objects"] = sorted(r.mesh_id for r in self.val_objs)
+        card = read_card(self.out)
+        card["operating_point"] = chosen
+        write_card(self.out, card)
+        return chosen
 
 
 def run_finetune(
@@ -360,13 +338,37 @@ def run_finetune(
     return summary
 
 
+def finetune(
+    meshes: str | Path,
+    out: str | Path,
+    recipe: str | None = "quick",
+    matcher: str | None = None,
+    base: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    **overrides: Any,
+) -> dict[str, Any]:
+    """``adapt finetune`` from Python (``adapt.finetune``); returns the training summary
+    (``out``, ``best``, ...).
+
+    Args:
+        meshes: folder of target-domain meshes; out: checkpoint folder to write.
+        recipe: recipe name or path (the CLI's default, ``quick``); matcher: retarget the
+            recipe to another matcher (``--matcher``); base: checkpoint to start from.
+        **overrides: recipe keys, as sections (``data={"instances": 10}``) or dotted keys
+            (``**{"data.instances": 10}``), as :func:`adapt.recipe.config_with` reads them.
+    """
+    conf = config_with(recipe, overrides)
+    if matcher is not None:
+        conf = for_matcher(conf, matcher)
+    return run_finetune(meshes, conf, out, base=base, resume=resume, progress=progress)
+
+
 class _CallableModule(types.ModuleType):
-    """``adapt.finetune`` names this module and the API function :func:`adapt.api.finetune`
-    (importing a submodule rebinds the package's attribute to it), so the module calls it."""
+    """``adapt.finetune`` names this module and the API function :func:`finetune` (importing a
+    submodule rebinds the package's attribute to it), so the module calls the function."""
 
     def __call__(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
-        from adapt.api import finetune
-
         return finetune(*args, **kwargs)
 
 

@@ -1,7 +1,9 @@
 """Synthetic homography pairs over any folder of images (the SH100 / SH200 pretraining data).
 
-Each pair is a pure function of ``(seed, split, index)``: item ``index`` of a split uses image
-``index // pairs_per_image`` and draws, with its own ``numpy.random.Generator``:
+Each pair is a pure function of ``(seed, split, image name, k)``: item ``index`` of a split is
+pair ``k = index % pairs_per_image`` of image ``index // pairs_per_image`` (so more or fewer pairs
+per image, or another image list, keep the pairs that both have) and draws, with its own
+``numpy.random.Generator``:
 
 1. a scale: the source image is resized so that one output pixel is one resized pixel, the
    crop spanning a fraction ``scale`` of the largest extent that fits with the margin below;
@@ -17,7 +19,8 @@ Each pair is a pure function of ``(seed, split, index)``: item ``index`` of a sp
 The ground-truth homography ``H_0to1`` maps view-0 pixels to view-1 pixels (pixel centres at
 integer coordinates, docs/architecture.md). Images are sampled with an exact float64 bilinear
 interpolation of the resized source (no fixed-point warp), so ``H_0to1`` describes the pixels
-to far below a pixel. Labels follow :mod:`synth.labels_2d` (the 3 / 5 px rules of synth.gt).
+to far below a pixel. Labels follow :func:`synth.gt.label_from_warps` (the 3 / 5 px rules of
+synth.gt).
 
 Image sources: a folder (every png/jpg/jpeg/bmp/tif/tiff/webp below it, sorted by relative
 path), or ``skimage`` for the photos bundled with scikit-image (offline, the same for every
@@ -26,6 +29,7 @@ user; see :data:`SKIMAGE_PHOTOS`).
 
 from __future__ import annotations
 
+import hashlib
 from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
@@ -38,8 +42,8 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from synth.config import ConfigError, merge
-from synth.gt import MatchLabels, check_label_thresholds
-from synth.labels_2d import in_frame_status, label_from_warps
+from synth.gt import MatchLabels, check_label_thresholds, in_frame_status, label_from_warps
+from synth.photos import DEBIAN_PHOTO_PACKAGES, DEBIAN_ROOT, PhotoCorpusError, debian_photos
 
 #: Corner perturbation (pixels at ``reference_width`` 640) of the paper's synthetic datasets.
 PRESETS: dict[str, float] = {"sh100": 100.0, "sh200": 200.0}
@@ -99,16 +103,21 @@ def _as_rgb_uint8(img: np.ndarray) -> np.ndarray:
 
 
 class ImageSource:
-    """Named RGB uint8 images from a folder or from scikit-image's bundled photos.
+    """Named RGB uint8 images from a folder, Debian's photo corpus or scikit-image's photos.
 
     Args:
-        source: a folder, or ``"skimage"``.
+        source: a folder, ``"debian"`` (:data:`synth.photos.DEBIAN_PHOTOS`, installed by
+            ``make pretrain-data``) or ``"skimage"``.
         memory: how many decoded images to keep in memory (LRU).
+        max_side: images whose longer side exceeds this many pixels are downscaled (area
+            interpolation) on load: wallpapers of 5120 x 2880 would hold 44 MB each in memory,
+            and the pairs are views of a few hundred pixels anyway.
     """
 
-    def __init__(self, source: str | Path, memory: int = 64) -> None:
+    def __init__(self, source: str | Path, memory: int = 64, max_side: int = 1600) -> None:
         self.source = str(source)
         self.memory = int(memory)
+        self.max_side = int(max_side)
         self._lru: OrderedDict[str, np.ndarray] = OrderedDict()
         if self.source == "skimage":
             self.kind = "skimage"
@@ -120,10 +129,17 @@ class ImageSource:
                 raise ImageSourceError(
                     "--images skimage needs scikit-image: pip install 'omniglue-adapt[pretrain]'"
                 ) from e
+        elif self.source == "debian":
+            try:
+                photos = debian_photos(strict=True)
+            except PhotoCorpusError as e:
+                raise ImageSourceError(str(e)) from e
+            self.kind, self.root = "debian", DEBIAN_ROOT
+            self.names = [p.relative_to(DEBIAN_ROOT).as_posix() for p in photos]
         else:
             root = Path(source)
             if not root.is_dir():
-                raise ImageSourceError(f"--images {root} is not a folder (or 'skimage')")
+                raise ImageSourceError(f"--images {root} is not a folder (or 'debian', 'skimage')")
             self.kind, self.root = "folder", root
             self.names = sorted(
                 p.relative_to(root).as_posix()
@@ -142,7 +158,13 @@ class ImageSource:
             import skimage
 
             return {"kind": "skimage", "version": skimage.__version__}
-        return {"kind": "folder", "path": str(self.root)}
+        if self.kind == "debian":
+            return {
+                "kind": "debian",
+                "packages": list(DEBIAN_PHOTO_PACKAGES),
+                "max_side": self.max_side,
+            }
+        return {"kind": "folder", "path": str(self.root), "max_side": self.max_side}
 
     def load(self, name: str) -> np.ndarray:
         """The ``H x W x 3`` uint8 RGB image called ``name``."""
@@ -165,6 +187,10 @@ class ImageSource:
                 code = cv2.COLOR_BGRA2RGBA if data.shape[2] == 4 else cv2.COLOR_BGR2RGB
                 data = cv2.cvtColor(data, code)
             img = data
+            scale = self.max_side / max(img.shape[:2])
+            if scale < 1:
+                size = (round(img.shape[1] * scale), round(img.shape[0] * scale))
+                img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
         img = _as_rgb_uint8(img)
         if self.memory > 0:
             self._lru[name] = img
@@ -392,14 +418,18 @@ def sample_pair(
     }
 
 
-def pair_rng(seed: int, split: str, index: int) -> np.random.Generator:
-    """The generator of pair ``index`` of ``split``: a pure function of its arguments."""
-    return np.random.default_rng([11, int(seed) & 0xFFFFFFFFFFFFFFFF, SPLIT_TAGS[split], index])
+def pair_rng(seed: int, split: str, name: str, k: int) -> np.random.Generator:
+    """The generator of pair ``k`` of image ``name`` in ``split``: a pure function of its
+    arguments (the name enters through its sha256, not Python's salted ``hash``)."""
+    digest = int.from_bytes(hashlib.sha256(name.encode()).digest()[:8], "little")
+    return np.random.default_rng(
+        [11, int(seed) & 0xFFFFFFFFFFFFFFFF, SPLIT_TAGS[split], digest, int(k)]
+    )
 
 
 # ----------------------------------------------------------------------------- labels
 class HomographyLabeler:
-    """Labels keypoints of a homography pair with the rules of :mod:`synth.labels_2d`.
+    """Labels keypoints of a homography pair with the rules of :func:`synth.gt.label_from_warps`.
 
     A keypoint is VISIBLE in the other view when its warp lands inside it (else OUT_OF_FRAME,
     hence unmatched); positives are mutual nearest neighbours within ``pos_th`` of the symmetric
@@ -479,8 +509,9 @@ class HomographyPairs(Dataset):
         """The raw pair (images and homography) of item ``index``; see :func:`sample_pair`."""
         if not 0 <= index < len(self):
             raise IndexError(f"pair {index} out of range (0..{len(self) - 1})")
-        image = self.source.load(self.image_name(index))
-        return sample_pair(image, pair_rng(self.seed, self.split, index), self.conf)
+        name = self.image_name(index)
+        rng = pair_rng(self.seed, self.split, name, index % self.ppi)
+        return sample_pair(self.source.load(name), rng, self.conf)
 
     def precompute(self, progress: bool = True, desc: str = "features") -> None:
         """Run the frozen features on every pair once (cache hits are cheap)."""

@@ -21,9 +21,10 @@ import numpy as np
 
 from synth import dataset as ds
 from synth.cameras import CameraPair, CameraSampler, parse_baseline
-from synth.config import merge
+from synth.config import Check, check_values, merge, prefixed
 from synth.gt import correspondence_field
 from synth.meshes import LoadedMesh, MeshError, MeshRecord, load_mesh, scan_meshes
+from synth.outputs import check_output_dir, write_failure
 from synth.render import BackgroundSampler, LightingSampler, Renderer, composite
 
 
@@ -49,18 +50,54 @@ DEFAULT_RENDER_CONF = {
 }
 
 
+#: Value checks of the render section (keys relative to it).
+RENDER_CHECKS = {
+    "pairs_per_mesh": Check("int", low=1),
+    "seed": Check("int", low=0),
+    "min_correspondences": Check("int", low=0),
+    "max_attempts": Check("int", low=1),
+    "platform": Check("str", choices=("osmesa", "egl")),
+    "categories_csv": Check("str", optional=True),
+    **prefixed("camera.", CameraSampler.conf_checks),
+    **prefixed("lighting.", LightingSampler.conf_checks),
+    **prefixed("background.", BackgroundSampler.conf_checks),
+}
+
+
 def normalise_render_conf(conf: dict | None) -> dict:
-    """Merge with the defaults and turn ``camera.baseline`` presets into an explicit range."""
-    conf = merge(DEFAULT_RENDER_CONF, conf)
+    """Merge with the defaults, check the values (:data:`RENDER_CHECKS`) and turn
+    ``camera.baseline`` presets into an explicit range."""
+    conf = check_values(merge(DEFAULT_RENDER_CONF, conf), RENDER_CHECKS, where="render.")
     conf["camera"]["baseline"] = list(parse_baseline(conf["camera"]["baseline"]))
     if conf["pairs_per_mesh"] < 1:
         raise RenderJobError(f"pairs_per_mesh must be >= 1, got {conf['pairs_per_mesh']}")
     return conf
 
 
-def pair_seed(seed: int, pid: str) -> int:
-    """A 63-bit seed for one pair, independent of worker and shard order."""
-    digest = hashlib.sha256(f"{seed}:{pid}".encode()).digest()
+#: Version of the rule that derives per-pair seeds (2: the subset enters the seed). It is part
+#: of a dataset's identity (:func:`render_identity`), so no cache made under another rule is
+#: reused as if it held the same pairs.
+SEED_SCHEME = 2
+
+
+def render_identity(conf: dict) -> dict:
+    """What determines a render's pairs: its merged settings and the seed rule."""
+    return {**conf, "seed_scheme": SEED_SCHEME}
+
+
+def subset_key(baseline: Sequence[float]) -> str:
+    """The key of a pair's subset: its baseline range, e.g. ``"15-45"`` for GSO Easy.
+
+    It enters :func:`pair_seed`, so that pairs with the same index in different subsets (an
+    Easy and a Hard render of one object) draw independent views instead of one shared view 0.
+    """
+    lo, hi = (float(x) for x in baseline)
+    return f"{lo:g}-{hi:g}"
+
+
+def pair_seed(seed: int, pid: str, subset: str) -> int:
+    """A 63-bit seed for one pair of one subset, independent of worker and shard order."""
+    digest = hashlib.sha256(f"{seed}:{subset}:{pid}".encode()).digest()
     return int.from_bytes(digest[:8], "little") >> 1
 
 
@@ -135,6 +172,7 @@ class PairRenderer:
         self._meshes: OrderedDict[str, LoadedMesh] = OrderedDict()
         self._mesh_errors: dict[str, str] = {}
         self._cache_size = mesh_cache_size
+        self._info_written = False
 
     def close(self) -> None:
         self.renderer.close()
@@ -160,7 +198,7 @@ class PairRenderer:
             return PairResult(pid, record.mesh_id, False, str(e), mesh_error=True)
         timings["load"] += time.perf_counter() - t
 
-        seed = pair_seed(self.conf["seed"], pid)
+        seed = pair_seed(self.conf["seed"], pid, subset_key(self.conf["camera"]["baseline"]))
         rng = np.random.default_rng(seed)
         best, attempts = -1, 0
         while attempts < self.conf["max_attempts"]:
@@ -200,6 +238,9 @@ class PairRenderer:
             attempts=attempts,
             background=self.conf["background"]["kind"],
         )
+        if not self._info_written:  # before the first pair.json: a finished pair is described
+            ds.write_dataset_info(self.out, render_identity(self.conf))
+            self._info_written = True
         ds.write_pair(
             self.out,
             rec,
@@ -281,8 +322,17 @@ def run_render(
     start = time.perf_counter()
     conf = normalise_render_conf(conf)
     meshes, out = Path(meshes), Path(out)
+    if meshes.is_file():
+        raise RenderJobError(
+            f"--meshes {meshes} is a file, not a folder. Pass the folder that holds it "
+            f"({meshes.parent})"
+        )
     if not meshes.is_dir():
-        raise RenderJobError(f"mesh folder {meshes} does not exist")
+        raise RenderJobError(
+            f"--meshes {meshes} does not exist. Pass the folder that holds your meshes"
+        )
+    if workers < 1:
+        raise RenderJobError(f"--workers {workers}: need at least 1 render process")
     records = scan_meshes(meshes, conf["categories_csv"])
     if mesh_ids is not None:
         known = {r.mesh_id for r in records}
@@ -296,11 +346,10 @@ def run_render(
             f"no meshes (OBJ, GLB/GLTF, PLY) found under {meshes}; see docs/dataset-format.md "
             "for the layouts that are recognised"
         )
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        ds.write_dataset_info(out, conf)
-    except PermissionError as e:
-        raise RenderJobError(f"cannot write to {out}: {e}") from e
+    check_output_dir(out, create=True)
+    # Refuse a folder of other settings now; dataset.json itself is written with the first
+    # finished pair, so a run that renders nothing leaves nothing that claims otherwise.
+    ds.check_dataset_info(out, render_identity(conf))
 
     planned = plan_pairs(records, conf["pairs_per_mesh"], shard)
     todo = [(r, k) for r, k in planned if not ds.pair_is_done(out, ds.pair_id(r.mesh_id, k))]
@@ -321,6 +370,7 @@ def run_render(
             on_result(res)
 
     bar = _progress(len(todo), progress, desc=f"render {out.name}")
+    resume = "rerun the same command: finished pairs are kept and skipped"
     try:
         if workers <= 1:
             worker = PairRenderer(conf, out)
@@ -337,6 +387,8 @@ def run_render(
                 for res in pool.imap(_run_task, todo, chunksize=1):
                     handle(res)
                     bar.update(1)
+    except OSError as e:
+        raise write_failure(e, out, resume) from e
     finally:
         bar.close()
 
@@ -350,9 +402,14 @@ def run_render(
         # Keep the pairs of objects rendered into this folder by earlier, filtered runs.
         for rec in ds.read_manifest(shard_manifest):
             done.setdefault(rec.pair_id, rec)
-    ds.write_manifest(shard_manifest, done.values())
-    if shard[1] == 1:
-        ds.merge_manifests(out)
+    if done or shard_manifest.is_file():
+        try:
+            ds.write_dataset_info(out, render_identity(conf))
+            ds.write_manifest(shard_manifest, done.values())
+            if shard[1] == 1:
+                ds.merge_manifests(out)
+        except OSError as e:
+            raise write_failure(e, out, resume) from e
     summary.seconds = time.perf_counter() - start
     return summary
 

@@ -89,6 +89,9 @@ BASE = {
     "num_workers": 0,
     "progress": False,
     "seed": 3,
+    # the tests below count validations and script their values; the step-0 validation has
+    # its own test (test_starting_weights_stay_best_unless_beaten)
+    "validate_at_start": False,
 }
 
 
@@ -456,10 +459,11 @@ def test_best_and_last_selection_and_card(tmp_path):
     assert card["best"]["step"] == 4 and card["last_val"]["score"] == 2.0
     assert card["trainer_conf"]["best_metric"] == "score" and "commit" in card["git"]
     assert card["time"]["elapsed_s"] >= 0
-    # only the files of the current checkpoint remain
+    # only the files of the current checkpoint and of the previous one (the fallback) remain
     ptr = ckpt.read_pointer(tmp_path)
     kept = sorted(p.relative_to(tmp_path).as_posix() for p in (tmp_path / "checkpoints").iterdir())
-    assert kept == sorted([ptr["last"], ptr["state"], ptr["best"]])
+    prev = ptr["previous"]
+    assert kept == sorted({ptr["last"], ptr["state"], ptr["best"], prev["last"], prev["state"]})
     rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [r.get("val/score") for r in rows if "val/score" in r] == [3.0, 1.0, 2.0]
     header = (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")
@@ -474,6 +478,33 @@ def test_best_and_last_selection_and_card(tmp_path):
     scores = iter([3.0])
     with pytest.raises(TrainingError, match="not among the validation metrics"):
         make(tmp_path / "bad", validate=validate, steps=2, best_metric="auc").fit()
+
+
+def test_starting_weights_stay_best_unless_beaten(tmp_path):
+    """Do no harm: step 0 is validated first and stays `best` unless a checkpoint beats it
+    strictly, whatever best_tolerance says."""
+
+    def run(folder, values, **kw):
+        scores = iter(values)
+        snaps = {}
+
+        def validate(model):
+            snaps[len(snaps)] = {k: v.clone() for k, v in model.state_dict().items()}
+            return {"score": next(scores)}
+
+        t = make(folder, validate=validate, steps=2 * (len(values) - 1), val_every=2,
+                 best_metric="score", best_mode="max", validate_at_start=True, **kw)  # fmt: skip
+        start = {k: v.clone() for k, v in t.model.state_dict().items()}
+        return t.fit(), snaps, start
+
+    s, snaps, start = run(tmp_path / "harm", [50.0, 49.0, 48.5], best_tolerance=2.0)
+    assert s["best"]["step"] == 0 and s["best"]["source"] == "validate (start)"
+    assert_same(weights(tmp_path / "harm" / "best.safetensors"), start)
+    rows = [json.loads(x) for x in (tmp_path / "harm" / "metrics.jsonl").read_text().splitlines()]
+    assert rows[0]["step"] == 0 and rows[0]["val/score"] == 50.0
+    s, snaps, _ = run(tmp_path / "help", [50.0, 52.0, 51.0], best_tolerance=2.0)
+    assert s["best"]["step"] == 4  # beats the start; the tolerance then applies between steps
+    assert_same(weights(tmp_path / "help" / "best.safetensors"), snaps[2])
 
 
 def test_best_tolerance_keeps_the_later_checkpoint_within_noise(tmp_path):

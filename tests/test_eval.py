@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -50,11 +51,18 @@ def run_eval_cli(
     return main(args)
 
 
+#: Views and keypoints enough for SIFT to find ~60-110 matches per Easy pair (with the TINY
+#: settings ~35, and the pose of 2 of the 3 Easy pairs is off by 30-40 deg).
+SIFT_VIEW = (
+    "render.camera.width=320", "render.camera.height=240", "features.extractor.max_keypoints=256"
+)  # fmt: skip
+
+
 def test_sift_mnn_is_deterministic(meshes, cache, tmp_path, capsys):
-    assert run_eval_cli(meshes, cache, "sift+mnn", tmp_path / "a") == 0
+    assert run_eval_cli(meshes, cache, "sift+mnn", tmp_path / "a", overrides=SIFT_VIEW) == 0
     printed = capsys.readouterr().out
     pngs = {p: p.stat().st_mtime_ns for p in cache.rglob("image0.png")}
-    assert run_eval_cli(meshes, cache, "sift+mnn", tmp_path / "b") == 0
+    assert run_eval_cli(meshes, cache, "sift+mnn", tmp_path / "b", overrides=SIFT_VIEW) == 0
     assert {p: p.stat().st_mtime_ns for p in cache.rglob("image0.png")} == pngs  # renders reused
     a = json.loads((tmp_path / "a" / "results.json").read_text())
     b = json.loads((tmp_path / "b" / "results.json").read_text())
@@ -69,6 +77,13 @@ def test_sift_mnn_is_deterministic(meshes, cache, tmp_path, capsys):
     assert a["background"]["kind"] == "black" and a["model"]["kind"] == "baseline"
     assert a["config"]["eval"]["pairs_per_object"] == 1
     assert f"pose estimator: {a['estimator']}" in printed and "near_identity" in printed
+    # Easy pairs (15-45 deg) of textured objects are solvable by SIFT+MNN: measured rotation
+    # errors 4.7 / 1.8 / 2.8 deg (acc@20 100 %); a wrong pose, intrinsics or matching step
+    # leaves them tens of degrees off. Floor: 2 of the 3 pairs within 20 deg.
+    easy = [p for p in a["pairs"] if p["subset"] == "easy"]
+    assert sum(p["rot_err"] is not None and p["rot_err"] < 20 for p in easy) >= 2
+    assert a["summary"]["subsets"]["easy"]["acc@20"] >= 60
+    assert a["summary"]["subsets"]["easy"]["precision"] >= 50  # measured 69 %
 
 
 def test_aliked_mnn_with_ratio_and_random_background(meshes, cache, tmp_path, capsys):
@@ -123,7 +138,7 @@ def test_held_out_excludes_the_cards_objects(meshes, cache, tmp_path, capsys):
     rc = run_eval_cli(
         meshes, cache, str(ckpt), tmp_path / "o2", overrides=(f"eval.test_ids=[{ids[0]}]",)
     )
-    assert rc == 1 and "trained or validated on" in capsys.readouterr().err
+    assert rc == 2 and "trained or validated on" in capsys.readouterr().err
 
 
 def test_held_out_selection_rules():
@@ -156,7 +171,7 @@ def test_parse_baselines():
 
 def test_unknown_checkpoint(meshes, cache, tmp_path, capsys):
     rc = run_eval_cli(meshes, cache, str(tmp_path / "nope"), tmp_path / "o")
-    assert rc == 1 and "sift+mnn" in capsys.readouterr().err
+    assert rc == 2 and "sift+mnn" in capsys.readouterr().err
 
 
 def test_match_threshold_and_keypoints_apply_to_every_learned_matcher(tmp_path):
@@ -185,3 +200,57 @@ def test_match_threshold_and_keypoints_apply_to_every_learned_matcher(tmp_path):
     conf["eval"]["match_threshold"], conf["eval"]["max_keypoints"] = None, 0
     with pytest.raises(EvalError, match="max_keypoints"):
         load_eval_model("lightglue", conf)
+
+
+# ----------------------------------------------------------------------------- the two accuracies
+def _scored_row(pair_id: str, rot: float | None, trans: float | None) -> dict:
+    """A per-pair row as ``results.json`` holds it (errors in deg, ``None`` = failed pose)."""
+    failed = rot is None
+    return {
+        "pair_id": pair_id, "mesh_id": pair_id.split("/")[0], "category": "box",
+        "subset": "easy", "rot_err": rot, "trans_err": trans,
+        "max_err": None if failed else max(rot, trans), "failed": failed,
+        "near_identity": False, "n_matches": 20, "n_inliers": 10, "n_predicted": 20,
+        "n_correct": 10, "n_gt": 40,
+    }  # fmt: skip
+
+
+#: rotation / translation-direction errors (deg): the first pair's rotation is good but its
+#: translation direction is 30 deg off, the third is the other way round, the last failed.
+HAND_ROWS = [
+    _scored_row("a/0", 2.0, 30.0),
+    _scored_row("a/1", 3.0, 4.0),
+    _scored_row("b/0", 12.0, 1.0),
+    _scored_row("b/1", None, None),
+]
+
+
+def test_rotation_and_max_error_accuracies_on_hand_made_rows():
+    from adapt.evaluation.run import restore_pairs, summarise
+
+    summ = summarise(restore_pairs(HAND_ROWS))["all"]
+    # rotation below 5 / 10 / 20: {a/0, a/1} / {a/0, a/1} / {a/0, a/1, b/0} of 4 pairs
+    assert [summ[f"acc@{t}"] for t in (5, 10, 20)] == [50.0, 50.0, 75.0]
+    # max(rot, trans) 30 / 4 / 12 / inf: a/0 never counts, b/0 only at 20
+    assert [summ[f"acc_max@{t}"] for t in (5, 10, 20)] == [25.0, 25.0, 50.0]
+    assert summ["auc@20"] < summ["acc_max@20"]  # AUC integrates the same max-error curve
+
+
+def test_eval_table_names_the_error_of_each_accuracy():
+    from adapt.evaluation.run import format_eval_table, restore_pairs, summarise
+
+    results = {
+        "model": {"name": "m", "kind": "baseline", "matcher": "mnn", "guidance": "none"},
+        "estimator": "opencv", "background": {"kind": "black"}, "test_objects": ["a", "b"],
+        "held_out": {"how": "all"}, "summary": summarise(restore_pairs(HAND_ROWS)),
+    }  # fmt: skip
+    lines = format_eval_table(results).splitlines()
+    # columns are two or more spaces apart; a heading holds at most one space ("rot acc@5")
+    heads = re.split(r"\s{2,}", next(line for line in lines if line.startswith("subset")))
+    assert [h for h in heads if "@" in h] == [
+        f"{e} {k}@{t}" for e, k in (("rot", "acc"), ("max(R,t)", "acc"), ("max(R,t)", "auc"))
+        for t in (5, 10, 20)
+    ]  # fmt: skip
+    all_row = dict(zip(heads, re.split(r"\s{2,}", lines[-1])))
+    assert all_row["rot acc@5"] == "50.0" and all_row["max(R,t) acc@5"] == "25.0"
+    assert "rot acc = % of pairs with rotation error" in "\n".join(lines)

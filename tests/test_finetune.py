@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from adapt.cli import main
 from adapt.finetune import FinetuneJob
-from synth.dataset import PairDataset
+from synth.dataset import PairDataset, read_image
 
 TINY = [
     "data.instances=1", "data.val_instances=1",
@@ -62,6 +64,11 @@ def test_checkpoint_folder_and_card(finished):
     assert not set(card["instances"]["train"]) & set(card["instances"]["val"])
     assert card["steps"] == 4 and "acc@10" in json.dumps(card)
     assert summary["steps"] == 4
+    # the validation that chose `best` is scored under a recorded protocol
+    protocol = card["protocol"]
+    assert protocol["operating_point"]["match_threshold"] == job.model.conf["filter_threshold"]
+    assert protocol["test_set"]["seed_offset"] == 1000
+    assert protocol["pose"]["backend"].startswith("opencv")
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert any("val/acc@5" in r for r in rows)
 
@@ -72,9 +79,11 @@ def test_only_the_matcher_trains(finished):
     assert all(torch.equal(frozen_before[k], after[k]) for k in frozen_before)
     assert not job.features.extractor.training
     assert all(not p.requires_grad for p in job.features.extractor.parameters())
-    changed = [
-        k for k, v in job.model.state_dict().items() if not torch.equal(v, matcher_before[k])
-    ]
+    # the last weights moved (job.model holds `best`, which may be the base: do no harm)
+    from safetensors.torch import load_file
+
+    last = load_file(str(job.out / "last.safetensors"))
+    changed = [k for k, v in last.items() if not torch.equal(v, matcher_before[k])]
     assert changed, "the matcher did not change"
     item = job.train_pairs[0]
     assert item["keypoints0"].shape == (64, 2) and item["gt_matches0"].shape == (64,)
@@ -99,7 +108,31 @@ def test_match_command_draws_matches(finished, tmp_path, capsys):
     img0, img1 = (str(ds.root / rec.files[f"image{v}"]) for v in (0, 1))
     out = tmp_path / "viz.png"
     assert main(["match", img0, img1, "--ckpt", str(tmp / "ckpt"), "--out", str(out)]) == 0
-    assert out.stat().st_size > 1000 and "matches" in capsys.readouterr().out
+    printed = re.fullmatch(
+        r"(\d+) matches, (\d+) inliers; picture: (.+)", capsys.readouterr().out.strip()
+    )
+    assert printed is not None and printed.group(3) == str(out)
+    n = int(printed.group(1))
+    # The checkpoint run the way `adapt eval` runs it (its own feature cache and loader) on the
+    # same pair: the command must print and draw exactly these matches.
+    from adapt.data import MatchingPairs, collate
+    from adapt.evaluation.pose import PoseEstimator
+    from adapt.evaluation.run import build_eval_config, load_eval_model
+    from adapt.viz import epipolar_inliers, match_canvas, pose_title, with_title_band
+
+    conf = build_eval_config(None, [f"data.cache_dir={tmp_path / 'cache'}", "eval.device=cpu"])
+    model = load_eval_model(str(tmp / "ckpt"), conf)
+    item = MatchingPairs([ds], model.features)[0]
+    m0 = np.asarray(model.match(collate([item])))
+    k0, k1 = item["keypoints0"].numpy(), item["keypoints1"].numpy()
+    assert n == int((m0 >= 0).sum()) > 0
+    p0, p1 = k0[m0 >= 0], k1[m0[m0 >= 0]]
+    # inliers of a fundamental matrix (no cameras known) green, outliers red
+    inliers = epipolar_inliers(p0, p1, PoseEstimator.default_conf["ransac_th_px"])
+    assert int(printed.group(2)) == int(inliers.sum()) > 0
+    canvas = match_canvas(read_image(Path(img0)), read_image(Path(img1)), p0, p1, inliers)
+    expected = with_title_band(canvas, pose_title("ckpt", n, inliers, None))
+    np.testing.assert_array_equal(read_image(out), expected)
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -111,14 +144,14 @@ def run_cli(args, capsys) -> tuple[int, str]:
 def test_empty_folder(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     rc, err = run_cli(["--meshes", str(tmp_path / "empty"), "--out", str(tmp_path / "o")], capsys)
-    assert rc == 1 and "no meshes" in err
+    assert rc == 2 and "no meshes" in err
 
 
 def test_more_instances_than_meshes(meshes, tmp_path, capsys):
     rc, err = run_cli(
         ["--meshes", str(meshes), "--out", str(tmp_path / "o"), "--instances", "7"], capsys
     )
-    assert rc == 1 and "only 3 meshes" in err
+    assert rc == 2 and "only 3 loadable meshes" in err
 
 
 def test_all_meshes_fail_to_load(tmp_path, capsys):
@@ -126,14 +159,14 @@ def test_all_meshes_fail_to_load(tmp_path, capsys):
     bad.mkdir(parents=True)
     (bad / "model.obj").write_text("this is not an obj\n")
     rc, err = run_cli(["--meshes", str(tmp_path / "bad"), "--out", str(tmp_path / "o")], capsys)
-    assert rc == 1 and ("could be loaded" in err or "no meshes" in err)
+    assert rc == 2 and ("could be loaded" in err or "no meshes" in err)
 
 
 def test_unwritable_output(meshes, tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("")
     rc, err = run_cli(["--meshes", str(meshes), "--out", str(blocker / "sub")], capsys)
-    assert rc == 1 and "cannot write" in err
+    assert rc == 2 and "--out" in err and "lies under" in err
 
 
 def test_base_of_another_matcher(meshes, tmp_path, capsys):
@@ -144,13 +177,13 @@ def test_base_of_another_matcher(meshes, tmp_path, capsys):
     rc, err = run_cli(
         ["--meshes", str(meshes), "--out", str(tmp_path / "o"), "--base", str(base)], capsys
     )
-    assert rc == 1 and "superglue checkpoint, not lightglue" in err
+    assert rc == 2 and "superglue checkpoint, not lightglue" in err
 
 
 def test_existing_run_needs_resume(finished, meshes, capsys):
     tmp = finished[0]
     rc, err = run_cli(["--meshes", str(meshes), "--out", str(tmp / "ckpt")], capsys)
-    assert rc == 1 and "--resume" in err
+    assert rc == 2 and "--resume" in err
 
 
 def test_resuming_a_finished_run_says_there_is_nothing_to_train(finished, meshes, tmp_path, capsys):
@@ -176,3 +209,38 @@ def test_shipped_bases_are_the_default(meshes, tmp_path, name):
     job = FinetuneJob(meshes, conf, tmp_path / "o", progress=False)
     assert job.base_entry["kind"] == "checkpoint" and name in job.base_entry["path"]
     assert job.model.conf["size"] == job.base_entry["matcher"]["conf"]["size"]
+
+
+def test_operating_point_is_chosen_on_validation_and_used_by_eval(finished):
+    """The card's threshold is the grid value that scores best on the validation pairs, each
+    grid score is what the model gets when run at that threshold the ordinary way, and `adapt
+    eval` scores the checkpoint at it unless eval.match_threshold fixes another."""
+    from adapt.evaluation.evaluate import THRESHOLDS, evaluate_pairs, matcher_fn
+    from adapt.evaluation.pose import PoseEstimator
+    from adapt.evaluation.run import load_eval_model, model_protocol
+
+    tmp, job, summary, _, _ = finished
+    ckpt = tmp / "ckpt"
+    op = json.loads((ckpt / "card.json").read_text())["operating_point"]
+    assert summary["operating_point"] == op
+    assert op["match_threshold"] in op["grid"] and op["pairs"] == len(job.val_pairs)
+    assert op["val_objects"] == sorted(r.mesh_id for r in job.val_objs)
+    best = max(op["grid"], key=lambda t: (op["acc_mean"][str(t)], t))
+    assert op["match_threshold"] == best
+    estimator = PoseEstimator(job.conf["eval"]["pose"])
+    for th in (op["grid"][0], op["grid"][-1]):
+        job.model.set_filter_threshold(th)
+        s = evaluate_pairs(job.val_pairs, matcher_fn(job.model, job.device), estimator,
+                           progress=False).summary()  # fmt: skip
+        assert np.mean([s[f"acc@{t}"] for t in THRESHOLDS]) == pytest.approx(
+            op["acc_mean"][str(th)]
+        )
+    conf = tiny_conf(tmp)
+    conf["eval"]["match_threshold"] = None
+    model = load_eval_model(str(ckpt), conf)
+    assert model.matcher_conf["filter_threshold"] == op["match_threshold"]
+    point = model_protocol(model, conf).operating_point["match_threshold"]
+    assert point["chosen_on_validation"] and point["val_objects"] == op["val_objects"]
+    conf["eval"]["match_threshold"] = 0.3
+    fixed = load_eval_model(str(ckpt), conf)
+    assert fixed.matcher_conf["filter_threshold"] == 0.3 and fixed.validated is None

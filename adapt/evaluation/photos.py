@@ -14,7 +14,6 @@ reconstruction) is a floor under the smallest threshold.
 
 from __future__ import annotations
 
-import copy
 import datetime
 import json
 import time
@@ -37,16 +36,6 @@ from adapt.evaluation.run import (
     write_json,
 )
 from synth.config import merge
-
-PHOTO_DEFAULTS: dict[str, Any] = {
-    "max_size": 1024,  # longer image side (px) for feature extraction; larger photos shrink
-    "seed": 0,  # seed of the pair draw per object and subset
-}
-
-
-def photo_schema() -> dict[str, Any]:
-    """The recipe section ``photos`` (its own top-level section beside ``eval``)."""
-    return copy.deepcopy(PHOTO_DEFAULTS)
 
 
 class PhotoViews:
@@ -124,7 +113,7 @@ def run_photo_eval(
         for spec in subsets:
             rng_range = parse_baseline(spec)
             subset = subset_name(rng_range)
-            rng = np.random.default_rng(pair_seed(int(conf["photos"]["seed"]), f"{obj}:{subset}"))
+            rng = np.random.default_rng(pair_seed(int(conf["photos"]["seed"]), obj, subset))
             chosen = pick_pairs(colmap, rng_range, n_pairs, rng)
             for i, j, angle in tqdm(chosen, desc=f"{obj} {subset}", disable=not progress):
                 v0, v1 = views[i], views[j]

@@ -35,32 +35,27 @@ from typing import Any
 
 import numpy as np
 
-from adapt.evaluation.evaluate import THRESHOLDS, EvalResult, MatchFn, evaluate_pairs
+from adapt.evaluation.evaluate import (
+    THRESHOLDS,
+    EvalResult,
+    MatchFn,
+    evaluate_pairs,
+    metric_heading,
+)
 from adapt.evaluation.pose import PoseEstimator
-from synth.config import ConfigError, deep_update, load_recipe, merge, parse_overrides
+from adapt.protocol import Protocol, make_protocol, scored_pairs_spec
+from adapt.recipe import build_config, eval_checks, eval_schema
+from synth.config import (
+    ConfigError,
+    check_values,
+    merge,
+)
+from synth.outputs import check_output_dir
 
 log = logging.getLogger("adapt.eval")
 
 #: Descriptor baselines that need no training: mutual nearest neighbours on local descriptors.
 BASELINE_MATCHERS = ("sift+mnn", "aliked+mnn")
-
-EVAL_DEFAULTS: dict[str, Any] = {
-    "test_ids": None,  # explicit held-out mesh ids (else: all objects not in the card)
-    "baselines": ["easy", "hard"],  # subsets: easy (15-45 deg), hard (60-90 deg) or "LO,HI"
-    "pairs_per_object": 10,  # test pairs per object and baseline
-    "seed_offset": 2000,  # render seed offset: test views differ from train (0) and val (1000)
-    "mnn_ratio": None,  # Lowe ratio for the +mnn baselines (e.g. 0.8), None = off
-    "which": "best",  # checkpoint weights: best | last
-    # Match-score threshold at test time for every learned matcher (None = each model's own
-    # matcher.filter_threshold), or per matcher name ({lightglue: 0.02}); one value for the
-    # zero-shot and the fine-tuned model of a matcher keeps their comparison fair.
-    "match_threshold": None,
-    # Keypoints per image for every model (None = each checkpoint's own, from its card); one
-    # value for all rows compares matchers on the same keypoints.
-    "max_keypoints": None,
-    "device": "auto",  # auto | cpu | cuda
-    "pose": PoseEstimator.default_conf,
-}
 
 RESULTS_FORMAT = "omniglue-adapt-eval"
 RESULTS_VERSION = 1
@@ -71,35 +66,9 @@ class EvalError(RuntimeError):
 
 
 # ----------------------------------------------------------------------------- config
-def eval_schema() -> dict[str, Any]:
-    """The recipe schema of ``adapt eval`` / ``adapt sweep``: the fine-tuning sections
-    (:func:`adapt.finetune.finetune_schema`) with the full ``eval`` section, ``sweep`` and
-    ``photos`` (:mod:`adapt.evaluation.photos`)."""
-    from adapt.evaluation.photos import photo_schema
-    from adapt.finetune import finetune_schema
-    from adapt.sweep import SWEEP_DEFAULTS
-
-    schema = finetune_schema()
-    schema["eval"] = copy.deepcopy(EVAL_DEFAULTS)
-    schema["sweep"] = copy.deepcopy(SWEEP_DEFAULTS)
-    schema["photos"] = photo_schema()
-    return schema
-
-
 def build_eval_config(recipe: str | None, overrides: Sequence[str] | None = None) -> dict:
-    """Defaults < recipe file < ``key=value`` overrides, checked against :func:`eval_schema`."""
-    conf = load_recipe(recipe) if recipe else {}
-    conf = deep_update(conf, parse_overrides(list(overrides or [])))
-    return merge(eval_schema(), conf)
-
-
-def finetune_part(conf: dict[str, Any]) -> dict[str, Any]:
-    """The sections of a full config that :class:`adapt.finetune.FinetuneJob` accepts."""
-    from adapt.finetune import finetune_schema
-
-    out = {k: copy.deepcopy(conf[k]) for k in finetune_schema() if k in conf}
-    out["eval"] = {"pose": copy.deepcopy(conf["eval"]["pose"])}
-    return out
+    """The config of ``adapt eval`` / ``adapt sweep``: :func:`adapt.recipe.build_config`."""
+    return build_config(recipe, overrides)
 
 
 def parse_baselines(spec: str | Sequence[Any]) -> list[str]:
@@ -203,6 +172,13 @@ class EvalModel:
         match: the matching function (:data:`adapt.evaluation.evaluate.MatchFn`).
         card: the checkpoint card (None for baselines and bundled base weights).
         identity: everything that decides the matches (weights hash, features, matcher conf).
+        matcher_conf: the matcher's resolved conf (threshold applied), or ``{"mnn_ratio": r}``
+            for the baselines: the operating point of :func:`model_protocol`.
+        module: the learned matcher itself (None for the baselines), e.g. to choose its
+            threshold on validation pairs.
+        validated: how its threshold was chosen on validation pairs
+            (:func:`adapt.evaluation.operating_point.choose_match_threshold`), or None when it
+            is a fixed value (``eval.match_threshold`` or the model's own).
     """
 
     name: str
@@ -212,6 +188,16 @@ class EvalModel:
     match: MatchFn
     card: dict[str, Any] | None = None
     identity: dict[str, Any] = field(default_factory=dict)
+    matcher_conf: dict[str, Any] = field(default_factory=dict)
+    module: Any = None
+    validated: dict[str, Any] | None = None
+
+    def set_validated_threshold(self, chosen: dict[str, Any]) -> None:
+        """Apply a threshold chosen on validation pairs (and record how it was chosen)."""
+        self.module.set_filter_threshold(chosen["match_threshold"])
+        self.matcher_conf = dict(self.module.conf)
+        self.identity = {**self.identity, "filter_threshold": chosen["match_threshold"]}
+        self.validated = dict(chosen)
 
     def describe(self) -> dict[str, Any]:
         return {
@@ -271,7 +257,9 @@ def _baseline_model(spec: str, conf: dict[str, Any], bank: FeatureBank) -> EvalM
     features = bank.get({"extractor": ex, "guidance": {"name": "none"}})
     ratio = conf["eval"]["mnn_ratio"]
     ident = {"features": features.identity(), "mnn_ratio": ratio}
-    return EvalModel(spec, "baseline", "mnn", features, mnn_fn(ratio), None, ident)
+    return EvalModel(
+        spec, "baseline", "mnn", features, mnn_fn(ratio), None, ident, {"mnn_ratio": ratio}
+    )
 
 
 def _check_lightglue_features(model: Any, features: Any, where: str) -> None:
@@ -288,7 +276,7 @@ def _checkpoint_model(
     path: Path, conf: dict[str, Any], bank: FeatureBank, kind: str, name: str
 ) -> EvalModel:
     from adapt.checkpoints import build_matcher, checkpoint_card, checkpoint_weights
-    from adapt.data import resolve_device
+    from adapt.device import resolve_device
     from adapt.evaluation.evaluate import matcher_fn
     from adapt.training import load_weights
     from adapt.weights import sha256_file
@@ -300,7 +288,7 @@ def _checkpoint_model(
     features = bank.get(eval_features(card["features"], conf))
     model = build_matcher(card)
     load_weights(weights, model, strict=True)
-    _apply_match_threshold(model, conf, card["matcher"]["name"])
+    validated = _apply_match_threshold(model, conf, card["matcher"]["name"], card)
     if card["matcher"]["name"] == "lightglue":
         _check_lightglue_features(model, features, f"checkpoint {path}")
     device = resolve_device(conf["eval"]["device"])
@@ -313,24 +301,35 @@ def _checkpoint_model(
         "filter_threshold": model.conf["filter_threshold"],
     }
     return EvalModel(
-        name, kind, card["matcher"]["name"], features, matcher_fn(model, device), card, ident
-    )
+        name, kind, card["matcher"]["name"], features, matcher_fn(model, device), card, ident,
+        dict(model.conf), model, validated,
+    )  # fmt: skip
 
 
-def _apply_match_threshold(model: Any, conf: dict[str, Any], matcher: str) -> None:
+def _apply_match_threshold(
+    model: Any, conf: dict[str, Any], matcher: str, card: dict[str, Any] | None = None
+) -> dict[str, Any] | None:
+    """Set the test-time threshold: ``eval.match_threshold`` when it names one for this
+    matcher, else the one the card chose on its validation objects (``operating_point``), else
+    the model's own. Returns the card's choice when that is what applies."""
     threshold = conf["eval"]["match_threshold"]
     if isinstance(threshold, dict):  # per matcher name, e.g. {lightglue: 0.02, superglue: 0.2}
         threshold = threshold.get(matcher)
+    chosen = (card or {}).get("operating_point")
+    validated = None
+    if threshold is None and chosen and chosen.get("match_threshold") is not None:
+        threshold, validated = chosen["match_threshold"], chosen
     if threshold is not None:
         try:
             model.set_filter_threshold(threshold)
         except ValueError as e:
             raise EvalError(f"eval.match_threshold: {e}") from None
+    return validated
 
 
 def _base_model(name: str, conf: dict[str, Any], bank: FeatureBank) -> EvalModel:
     from adapt.checkpoints import default_base, load_base
-    from adapt.data import resolve_device
+    from adapt.device import resolve_device
     from adapt.evaluation.evaluate import matcher_fn
     from adapt.models import get_matcher
 
@@ -348,7 +347,10 @@ def _base_model(name: str, conf: dict[str, Any], bank: FeatureBank) -> EvalModel
     model = model.to(device).eval()
     ident = {"base": entry, "matcher": {"name": name, "conf": model.conf}}
     ident["features"] = features.identity()
-    return EvalModel(name, "base", name, features, matcher_fn(model, device), None, ident)
+    return EvalModel(
+        name, "base", name, features, matcher_fn(model, device), None, ident, dict(model.conf),
+        model,
+    )  # fmt: skip
 
 
 def load_eval_model(spec: str, conf: dict[str, Any], bank: FeatureBank | None = None) -> EvalModel:
@@ -368,6 +370,57 @@ def load_eval_model(spec: str, conf: dict[str, Any], bank: FeatureBank | None = 
             f"{', '.join(BASELINE_MATCHERS + tuple(MATCHERS))}"
         )
     return _checkpoint_model(path, conf, bank, "checkpoint", spec)
+
+
+def model_protocol(model: EvalModel, conf: dict[str, Any]) -> Protocol:
+    """The :class:`adapt.protocol.Protocol` under which ``conf`` evaluates ``model``."""
+    ev = conf["eval"]
+    test = scored_pairs_spec(
+        conf["render"], parse_baselines(ev["baselines"]), int(ev["pairs_per_object"]),
+        int(ev["seed_offset"]),
+    )  # fmt: skip
+    backend = PoseEstimator(ev["pose"]).backend_name
+    return make_protocol(
+        model.features.conf, model.matcher, model.matcher_conf, ev["pose"], backend,
+        conf["labels"], test, model.validated,
+    )  # fmt: skip
+
+
+def validate_threshold(
+    model: Any, meshes: Path, val_objects: list[Any], conf: dict[str, Any], progress: bool
+) -> None:
+    """Give a model without a chosen threshold (a base, zero-shot) the one chosen by the
+    fine-tunes' rule on ``val_objects`` (:mod:`adapt.evaluation.operating_point`), unless
+    ``eval.match_threshold`` fixes one for its matcher or the model's card already holds one;
+    so a gain compares two models validated alike."""
+    from adapt.data import MatchingPairs, render_sets
+    from adapt.device import resolve_device
+    from adapt.evaluation.operating_point import choose_match_threshold
+    from adapt.evaluation.pose import PoseEstimator
+    from adapt.recipe import VAL_SEED_OFFSET
+    from synth.gt import KeypointLabeler
+
+    fixed = conf["eval"]["match_threshold"]
+    if isinstance(fixed, dict):
+        fixed = fixed.get(model.matcher)
+    if fixed is not None or model.module is None or model.validated or not val_objects:
+        return
+    sets = render_sets(
+        meshes, val_objects, conf["render"], conf["data"]["val_pairs"],
+        Path(conf["data"]["cache_dir"]), progress, seed_offset=VAL_SEED_OFFSET,
+    )  # fmt: skip
+    pairs = MatchingPairs(sets, model.features, KeypointLabeler(conf["labels"]))
+    pairs.precompute(progress, desc=f"features (validation, {model.name})")
+    device = resolve_device(conf["eval"]["device"])
+    chosen = choose_match_threshold(
+        model.module, pairs, device, PoseEstimator(conf["eval"]["pose"])
+    )
+    chosen["val_objects"] = sorted(r.mesh_id for r in val_objects)
+    model.set_validated_threshold(chosen)
+    print(
+        f"  zero-shot threshold {chosen['match_threshold']} "
+        f"(chosen on {len(pairs)} validation pairs)"
+    )
 
 
 # ----------------------------------------------------------------------------- objects
@@ -435,7 +488,7 @@ def render_test_sets(
     meshes: str | Path, objects: Sequence[Any], conf: dict[str, Any], progress: bool
 ) -> list[Any]:
     """Render (or reuse from the cache) the test pairs: one dataset per baseline."""
-    from adapt.finetune import render_sets
+    from adapt.data import render_sets
 
     ev = conf["eval"]
     n = int(ev["pairs_per_object"])
@@ -547,25 +600,39 @@ def run_eval(
     """The whole ``adapt eval`` job; writes ``out/results.json`` and returns its content; with
     ``draw > 0`` also ``out/matches/<subset>_<k>.png`` of the first ``draw`` pairs per subset."""
     start = time.time()
-    conf = merge(eval_schema(), conf)
+    conf = check_values(merge(eval_schema(), conf), eval_checks())
     parse_baselines(conf["eval"]["baselines"])  # fail fast on a bad spec
-    out = Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise EvalError(f"cannot write to --out {out}: {e}") from e
+    out = check_output_dir(out, "--out")
+    check_output_dir(conf["data"]["cache_dir"], "data.cache_dir")
     model = load_eval_model(ckpt, conf)
     records = scan_loadable(meshes, conf)
     objects, held = held_out_objects(records, conf["eval"]["test_ids"], model.card)
+    if conf["eval"]["val_ids"]:
+        by_id = {r.mesh_id: r for r in records}
+        missing = [i for i in conf["eval"]["val_ids"] if i not in by_id]
+        if missing:
+            raise EvalError(f"eval.val_ids not found under --meshes: {', '.join(missing[:5])}")
+        clash = sorted(set(conf["eval"]["val_ids"]) & {r.mesh_id for r in objects})
+        if clash and conf["eval"]["test_ids"] is not None:
+            raise EvalError(f"eval.val_ids include eval.test_ids: {', '.join(clash[:5])}")
+        objects = [r for r in objects if r.mesh_id not in set(conf["eval"]["val_ids"])]
+        held["excluded"] = sorted(set(held["excluded"]) | set(conf["eval"]["val_ids"]))
+        if not objects:
+            raise EvalError("no test object is left once eval.val_ids are taken out")
+        validate_threshold(model, meshes, [by_id[i] for i in conf["eval"]["val_ids"]], conf,
+                           progress)  # fmt: skip
     datasets = render_test_sets(meshes, objects, conf, progress)
     result, _ = evaluate_model(model, datasets, conf, progress)
     if draw > 0:
         from adapt.evaluation.pictures import draw_rendered_pairs
 
         draw_rendered_pairs(model, datasets, conf, out / "matches", draw)
+    protocol = model_protocol(model, conf)
     results = {
         "format": RESULTS_FORMAT,
         "version": RESULTS_VERSION,
+        "protocol": protocol.to_json(),
+        "protocol_hash": protocol.hash(),
         "model": model.describe(),
         "meshes": str(meshes),
         "test_objects": [r.mesh_id for r in objects],
@@ -601,9 +668,9 @@ def subset_order(names: Sequence[str]) -> list[str]:
 
 def format_eval_table(results: dict[str, Any]) -> str:
     """The printed table of :func:`run_eval` results: per subset, then per category."""
-    cols = [f"acc@{t}" for t in THRESHOLDS] + [f"auc@{t}" for t in THRESHOLDS]
+    cols = [f"{name}@{t}" for name in ("acc", "acc_max", "auc") for t in THRESHOLDS]
     cols += ["precision", "recall", "failures", "near_identity"]
-    heads = ["subset", "category", "pairs", *cols]
+    heads = ["subset", "category", "pairs", *(metric_heading(c) for c in cols)]
     rows = []
     summ = results["summary"]
     for s in subset_order(list(summ["subsets"])):
@@ -629,9 +696,12 @@ def format_eval_table(results: dict[str, Any]) -> str:
     head = [
         f"model: {m['name']} ({m['kind']}, matcher {m['matcher']}, guidance {m['guidance']})",
         f"pose estimator: {results['estimator']}",
+        f"protocol: {results.get('protocol_hash', '-')} (operating point "
+        f"{json.dumps((results.get('protocol') or {}).get('operating_point'))})",
         f"background: {results['background']['kind']}",
         f"test objects: {len(results['test_objects'])} ({results['held_out']['how']})",
-        "acc = % of pairs with rotation error < threshold (deg); auc on max(rot, transl. dir.); "
+        "rot acc = % of pairs with rotation error < threshold (deg; the paper's GSO metric); "
+        "max(R,t) acc / auc = accuracy / AUC on max(rotation, translation-direction error); "
         "precision/recall % vs depth GT; failures = no pose; near_identity = estimated "
         "rotation within 1 deg of identity",
     ]
