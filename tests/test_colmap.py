@@ -148,6 +148,8 @@ def test_eval_photos_matches_rendered_eval(rendered, tmp_path, capsys):
     res = json.loads((out / "results.json").read_text())
     assert res["background"]["kind"] == "photos" and "acc@10" in res["summary"]["subsets"]["easy"]
     assert res["summary"]["all"]["precision"] is None  # no depth: undefined, not 0
+    assert len(res["protocol_hash"]) > 8 and set(res["protocol"]["test_set"]["photos"]) == set(
+        find_models(rendered / "colmap"))  # fmt: skip
     assert (out / "matches" / "easy_01.png").is_file() and "pictures:" in printed
     rows = {r["pair_id"]: r for r in res["pairs"]}
 

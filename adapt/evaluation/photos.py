@@ -15,6 +15,7 @@ reconstruction) is a floor under the smallest threshold.
 from __future__ import annotations
 
 import datetime
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -35,6 +36,7 @@ from adapt.evaluation.run import (
     summarise,
     write_json,
 )
+from adapt.protocol import make_protocol
 from synth.config import merge
 
 
@@ -76,6 +78,14 @@ def _batch(v0: dict[str, Any], v1: dict[str, Any]) -> dict[str, Any]:
         h, w = v["image"].shape[:2]
         item.update(_view_tensors(v["feats"], i, (w, h)))
     return collate([item])
+
+
+def _model_hash(folder: Path) -> str:
+    """sha256 of a model's ``cameras.txt`` + ``images.txt`` (the photos' poses and intrinsics)."""
+    digest = hashlib.sha256()
+    for name in ("cameras.txt", "images.txt"):
+        digest.update((Path(folder) / name).read_bytes())
+    return digest.hexdigest()
 
 
 def run_photo_eval(
@@ -151,9 +161,23 @@ def run_photo_eval(
             f"{', '.join(subsets)}; photograph the object from more directions or pass "
             "--baseline with other ranges"
         )
+    # The protocol (adapt.protocol) of photo pairs: which photos and how pairs were drawn
+    # instead of how pairs were rendered; runs on the same photos compare, rendered ones do not.
+    test_set = {
+        "photos": {obj: _model_hash(folder) for obj, folder in found.items()},
+        "baselines": subsets,
+        "pairs_per_object": n_pairs,
+        "photos_conf": conf["photos"],
+    }
+    protocol = make_protocol(
+        model.features.conf, model.matcher, model.matcher_conf, conf["eval"]["pose"],
+        estimator.backend_name, conf["labels"], test_set, model.validated,
+    )  # fmt: skip
     results = {
         "format": RESULTS_FORMAT,
         "version": RESULTS_VERSION,
+        "protocol": protocol.to_json(),
+        "protocol_hash": protocol.hash(),
         "model": model.describe(),
         "photos": str(photos),
         "test_objects": list(found),
