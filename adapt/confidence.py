@@ -99,6 +99,7 @@ def train_confidence(
     from adapt.training.checkpoint import load_weights, save_weights, write_card
     from adapt.weights import sha256_file
     from synth.config import merge
+    from synth.outputs import check_output_dir
 
     c = merge(CONFIDENCE_DEFAULTS, conf or {}, where="confidence.")
     card = checkpoint_card(ckpt)
@@ -107,7 +108,7 @@ def train_confidence(
     if "recipe" not in card or "instances" not in card:
         raise ConfidenceError(f"{ckpt}: the card has no recipe/instances to rebuild its pairs from")
     weights = checkpoint_weights(ckpt, which)
-    out = Path(out)
+    out = check_output_dir(out, "--out")
     if (out / "card.json").exists():
         raise ConfidenceError(f"{out} already holds a checkpoint; choose another --out")
     job = FinetuneJob(meshes, card["recipe"], out, progress=progress)

@@ -194,8 +194,11 @@ def export_checkpoint(ckpt: str | Path, fmt: str, out: str | Path, which: str = 
         ExportError: unknown format; a non-LightGlue checkpoint asked for ``kornia`` /
             ``lightglue``; a DINOv2-guided LightGlue (kornia has no guided attention).
     """
+    from synth.outputs import check_output_file
+
     if fmt not in EXPORT_FORMATS:
         raise ExportError(f"--format must be one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")
+    check_output_file(out, "--out")  # before the work, like every command's outputs
     card = checkpoint_card(ckpt)
     weights = checkpoint_weights(ckpt, which)
     name = card["matcher"]["name"]

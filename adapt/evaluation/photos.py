@@ -38,6 +38,7 @@ from adapt.evaluation.run import (
 )
 from adapt.protocol import make_protocol
 from synth.config import merge
+from synth.outputs import check_output_dir
 
 
 class PhotoViews:
@@ -110,8 +111,8 @@ def run_photo_eval(
     conf = merge(eval_schema(), conf)
     subsets = parse_baselines(conf["eval"]["baselines"])
     n_pairs = int(conf["eval"]["pairs_per_object"])
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_dir(out, "--out", create=True)
+    check_output_dir(conf["data"]["cache_dir"], "data.cache_dir")  # the feature cache
     model = load_eval_model(ckpt, conf)
     estimator = PoseEstimator(conf["eval"]["pose"])
     found = find_models(photos)
