@@ -460,7 +460,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="evaluate a checkpoint or baseline on held-out objects (GSO-table metrics)",
         description="Render test pairs of held-out objects (cached), match them, estimate the "
         "relative pose and report pose accuracy/AUC @5/10/20, match precision/recall, failures "
-        "and near-identity poses per subset and category; writes OUT/results.json.",
+        "and near-identity poses per subset and category; writes OUT/results.json. With "
+        "--photos instead of --meshes: posed photos (COLMAP text models), pairs drawn by "
+        "relative rotation into the same subsets, pose metrics only.",
     )
     p.add_argument("--meshes", default=None, help="folder of target-domain meshes")
     p.add_argument(
