@@ -125,7 +125,8 @@ class MatchingPipeline:
         3000 photo needs >22 GB); keypoints are returned in the original pixels all the same.
 
         Returns ``keypoints0`` (N x 2), ``keypoints1`` (M x 2), ``matches0`` (N, -1 = none),
-        ``scores0`` (N) and the matched point arrays ``points0``/``points1`` (K x 2).
+        ``scores0`` (N), the matched point arrays ``points0``/``points1`` (K x 2) and
+        ``valid0``/``valid1`` (N / M bool: real keypoints, which precede any padding).
         """
         from adapt.data import _view_tensors, collate
 
@@ -151,6 +152,8 @@ class MatchingPipeline:
             "scores0": pred["matching_scores0"][0].cpu().numpy(),
             "points0": k0[valid],
             "points1": k1[m0[valid]],
+            "valid0": item["mask0"].numpy(),
+            "valid1": item["mask1"].numpy(),
         }
 
 
@@ -184,22 +187,43 @@ def build_matcher(card: dict[str, Any]) -> BaseMatcher:
     return get_matcher(card["matcher"]["name"], conf)
 
 
+def apply_operating_point(matcher: BaseMatcher, card: dict[str, Any]) -> None:
+    """Run ``matcher`` at the threshold its card chose on validation (``operating_point``), if
+    the card has one."""
+    chosen = (card.get("operating_point") or {}).get("match_threshold")
+    if chosen is not None:
+        matcher.set_filter_threshold(chosen)
+
+
 def load_pipeline(
     ckpt: str | Path, which: str = "best", device: str = "auto", cache_dir: str | None = None
 ) -> MatchingPipeline:
     """Rebuild the features and matcher of a checkpoint folder and load its weights; the
     matcher runs at the threshold its card chose on validation (``operating_point``), if any."""
-    card = checkpoint_card(ckpt)
-    weights = checkpoint_weights(ckpt, which)
+    return build_pipeline(checkpoint_card(ckpt), checkpoint_weights(ckpt, which), device, cache_dir)
+
+
+def build_pipeline(
+    card: dict[str, Any],
+    weights: str | Path,
+    device: str = "auto",
+    cache_dir: str | None = None,
+    matcher_conf: dict[str, Any] | None = None,
+) -> MatchingPipeline:
+    """The features and matcher that ``card`` describes, with ``weights`` loaded strictly and
+    the card's validated threshold applied (:func:`apply_operating_point`); ``matcher_conf``
+    overrides entries of the card's matcher config (its ``filter_threshold`` wins over both)."""
     fconf = dict(card["features"])
     fconf["device"] = device
     if cache_dir is not None:
         fconf["cache_dir"] = cache_dir
     features = FrozenFeatures(fconf)
+    if matcher_conf:
+        card = {**card, "matcher": {**card["matcher"]}}
+        card["matcher"]["conf"] = {**card["matcher"]["conf"], **matcher_conf}
     matcher = build_matcher(card)
     load_weights(weights, matcher, strict=True)
-    chosen = (card.get("operating_point") or {}).get("match_threshold")
-    if chosen is not None:
-        matcher.set_filter_threshold(chosen)
+    if "filter_threshold" not in (matcher_conf or {}):
+        apply_operating_point(matcher, card)
     dev = resolve_device(device)
     return MatchingPipeline(features, matcher.to(dev).eval(), card, dev)

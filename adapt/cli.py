@@ -76,6 +76,14 @@ def _cmd_render(args: argparse.Namespace) -> int:
             print(f"preview: {sheet}")
         else:
             print("preview: no pairs to show")
+    if args.colmap:
+        from synth import dataset as ds
+        from synth.colmap import write_render_models
+
+        out = Path(args.out)
+        records = ds.read_manifest(ds.shard_manifest_path(out, *shard))
+        models = write_render_models(out, out / "colmap", records)
+        print(f"colmap: {len(models)} text models in {out / 'colmap'}")
     return 0 if summary.rendered + summary.reused > 0 else 1
 
 
@@ -206,7 +214,8 @@ def _cmd_scenes(args: argparse.Namespace) -> int:
 
 def _cmd_match(args: argparse.Namespace) -> int:
     from adapt.checkpoints import load_pipeline
-    from adapt.viz import draw_matches
+    from adapt.evaluation.pose import PoseEstimator
+    from adapt.viz import draw_pose_matches, epipolar_inliers
     from synth.dataset import read_image
     from synth.outputs import check_output_file
 
@@ -227,9 +236,35 @@ def _cmd_match(args: argparse.Namespace) -> int:
     pipe = load_pipeline(args.ckpt, which=args.which, device=args.device, cache_dir="")
     res = pipe.match(img0, img1, long_side=args.resize)
     n = len(res["points0"])
-    draw_matches(img0, img1, res["points0"], res["points1"], args.out,
-                 title=f"{Path(args.ckpt).name}: {n} matches")  # fmt: skip
-    print(f"{n} matches; picture: {args.out}")
+    # No cameras known: inliers of a fundamental matrix (the pose estimator's pixel threshold).
+    inliers = epipolar_inliers(
+        res["points0"], res["points1"], PoseEstimator.default_conf["ransac_th_px"]
+    )
+    draw_pose_matches(img0, img1, res["points0"], res["points1"], inliers, None, args.out,
+                      Path(args.ckpt).name)  # fmt: skip
+    kept = "no epipolar model" if inliers is None else f"{int(inliers.sum())} inliers"
+    print(f"{n} matches, {kept}; picture: {args.out}")
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from adapt.export import export_checkpoint
+
+    print(export_checkpoint(args.ckpt, args.format, args.out, which=args.which).message())
+    return 0
+
+
+def _cmd_confidence(args: argparse.Namespace) -> int:
+    from adapt.confidence import train_confidence
+
+    conf = {k: v for k, v in (("steps", args.steps), ("lr", args.lr)) if v is not None}
+    entry = train_confidence(args.ckpt, args.meshes, args.out, conf, progress=not args.quiet)
+    print(
+        f"confidence heads: {entry['steps']} steps, loss {entry['loss_first']:.3f} -> "
+        f"{entry['loss_last']:.3f}, right on {entry['accuracy_before']:.1f} -> "
+        f"{entry['accuracy_after']:.1f} % of validation keypoints"
+    )
+    print(f"checkpoint: {args.out}/best.safetensors (card: {args.out}/card.json)")
     return 0
 
 
@@ -264,9 +299,18 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     conf = build_eval_config(args.recipe, overrides)
     name = Path(args.ckpt).name.replace("+", "-") or "model"
     out = Path(args.out or f"eval/{name}")
-    results = run_eval(args.meshes, args.ckpt, conf, out, progress=not args.quiet)
+    if (args.meshes is None) == (args.photos is None):
+        raise ConfigError("pass --meshes (rendered test pairs) or --photos (COLMAP models)")
+    if args.photos is not None:
+        from adapt.evaluation.photos import run_photo_eval
+
+        results = run_photo_eval(args.photos, args.ckpt, conf, out, not args.quiet, args.draw)
+    else:
+        results = run_eval(args.meshes, args.ckpt, conf, out, not args.quiet, args.draw)
     print(format_eval_table(results))
     print(f"results: {out / 'results.json'}")
+    if args.draw:
+        print(f"pictures: {out / 'matches'}")
     return 0
 
 
@@ -335,6 +379,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--background", default=None, help="black | white | noise | images")
     p.add_argument("--platform", default=None, help="OpenGL platform: osmesa (default) | egl")
     p.add_argument("--preview", action="store_true", help="write OUT/preview.png")
+    p.add_argument(
+        "--colmap", action="store_true", help="also write OUT/colmap/<mesh_id>/: COLMAP text "
+        "models of the renders (what `adapt eval --photos` reads)",
+    )  # fmt: skip
     p.add_argument("--strict", action="store_true", help="a mesh that fails to load is fatal")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_config_args(p)
@@ -412,15 +460,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="evaluate a checkpoint or baseline on held-out objects (GSO-table metrics)",
         description="Render test pairs of held-out objects (cached), match them, estimate the "
         "relative pose and report pose accuracy/AUC @5/10/20, match precision/recall, failures "
-        "and near-identity poses per subset and category; writes OUT/results.json.",
+        "and near-identity poses per subset and category; writes OUT/results.json. With "
+        "--photos instead of --meshes: posed photos (COLMAP text models), pairs drawn by "
+        "relative rotation into the same subsets, pose metrics only.",
     )
-    p.add_argument("--meshes", required=True, help="folder of target-domain meshes")
+    p.add_argument("--meshes", default=None, help="folder of target-domain meshes")
+    p.add_argument(
+        "--photos",
+        default=None,
+        help="instead of --meshes: folder of posed photos, COLMAP text models (cameras.txt, "
+        "images.txt, images/), one per object; pose metrics only",
+    )
     p.add_argument(
         "--ckpt",
         required=True,
         help="checkpoint folder, a matcher name (its base weights, zero-shot) or a baseline: "
         "sift+mnn, aliked+mnn",
     )
+    p.add_argument(
+        "--draw", type=int, default=0, help="draw N pairs per subset to OUT/matches/ (RANSAC "
+        "inliers green, outliers red, rotation error in the title)",
+    )  # fmt: skip
     p.add_argument(
         "--baseline", default=None, help="subsets, e.g. easy,hard (default) or easy,30,50"
     )
@@ -482,6 +542,34 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default=None, help="also write the Markdown table here")
     p.set_defaults(func=_cmd_compare)
+
+    p = sub.add_parser(
+        "export",
+        help="export a checkpoint for kornia / the reference LightGlue, or as one safetensors file",
+        description="kornia | lightglue: a LightGlue checkpoint as the state_dict those "
+        "LightGlue classes load with strict=True, plus FILE.json (expected features, settings to "
+        "run with). safetensors: any matcher as one file with its card (adapt.load reads it).",
+    )
+    p.add_argument("ckpt", help="checkpoint folder (with card.json)")
+    p.add_argument("--format", required=True, help="kornia | lightglue | safetensors")
+    p.add_argument("--out", required=True, help="output file (.pth or .safetensors)")
+    p.add_argument("--which", default="best", help="best | last")
+    p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser(
+        "confidence",
+        help="train a fine-tuned LightGlue's confidence heads (early exit, point pruning)",
+        description="Train only token_confidence of a LightGlue checkpoint on its own training "
+        "pairs (LightGlue's BCE on 'this layer predicts what the last one does', detached "
+        "inputs); writes a new checkpoint folder whose exports keep early exit and pruning on.",
+    )
+    p.add_argument("ckpt", help="fine-tuned LightGlue checkpoint folder")
+    p.add_argument("--meshes", required=True, help="the mesh folder it was fine-tuned on")
+    p.add_argument("--out", required=True, help="new checkpoint folder")
+    p.add_argument("--steps", type=int, default=None, help="training steps (default 300)")
+    p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_confidence)
 
     p = sub.add_parser("weights", help="list every weight file and where it resolves")
     p.set_defaults(func=_cmd_weights)
@@ -586,6 +674,7 @@ def _input_errors() -> tuple[type[BaseException], ...]:
     from adapt.checkpoints import CheckpointMismatch
     from adapt.compare import CompareError
     from adapt.evaluation.run import EvalError
+    from adapt.export import ExportError
     from adapt.finetune import FinetuneError
     from adapt.homography import ImageSourceError
     from adapt.megadepth import MegaDepthError
@@ -609,6 +698,7 @@ def _input_errors() -> tuple[type[BaseException], ...]:
         ImageSourceError,
         MegaDepthError,
         EvalError,
+        ExportError,
         SweepError,
         CheckpointMismatch,
         CompareError,

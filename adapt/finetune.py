@@ -12,7 +12,9 @@
 from __future__ import annotations
 
 import logging
+import sys
 import time
+import types
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +35,7 @@ from adapt.evaluation.operating_point import choose_match_threshold
 from adapt.evaluation.pose import PoseEstimator
 from adapt.models import MATCHERS, get_matcher
 from adapt.protocol import Protocol, make_protocol, scored_pairs_spec
-from adapt.recipe import VAL_SEED_OFFSET, recipe_checks, recipe_schema
+from adapt.recipe import VAL_SEED_OFFSET, config_with, recipe_checks, recipe_schema
 from adapt.training import Trainer, load_weights, read_card
 from adapt.training.checkpoint import write_card
 from synth.config import ConfigError, check_values, merge
@@ -334,3 +336,40 @@ def run_finetune(
     summary["out"] = str(out)
     summary["seconds"] = time.time() - start
     return summary
+
+
+def finetune(
+    meshes: str | Path,
+    out: str | Path,
+    recipe: str | None = "quick",
+    matcher: str | None = None,
+    base: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    **overrides: Any,
+) -> dict[str, Any]:
+    """``adapt finetune`` from Python (``adapt.finetune``); returns the training summary
+    (``out``, ``best``, ...).
+
+    Args:
+        meshes: folder of target-domain meshes; out: checkpoint folder to write.
+        recipe: recipe name or path (the CLI's default, ``quick``); matcher: retarget the
+            recipe to another matcher (``--matcher``); base: checkpoint to start from.
+        **overrides: recipe keys, as sections (``data={"instances": 10}``) or dotted keys
+            (``**{"data.instances": 10}``), as :func:`adapt.recipe.config_with` reads them.
+    """
+    conf = config_with(recipe, overrides)
+    if matcher is not None:
+        conf = for_matcher(conf, matcher)
+    return run_finetune(meshes, conf, out, base=base, resume=resume, progress=progress)
+
+
+class _CallableModule(types.ModuleType):
+    """``adapt.finetune`` names this module and the API function :func:`finetune` (importing a
+    submodule rebinds the package's attribute to it), so the module calls the function."""
+
+    def __call__(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
+        return finetune(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule

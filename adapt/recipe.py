@@ -1,20 +1,21 @@
 """The recipe schema: every section a recipe may hold, with its defaults and value checks.
 
 A recipe is one YAML file with a section per stage (``data``, ``render``, ``features``,
-``labels``, ``matcher``, ``train``, ``eval``, ``sweep``). Commands merge the whole recipe against
-this schema, so a typo in any section is reported with the valid keys, whichever command reads
-the file, and every value is checked (type, range, choices) before any work starts.
+``labels``, ``matcher``, ``train``, ``eval``, ``sweep``, ``photos``). Commands merge the whole
+recipe against this schema, so a typo in any section is reported with the valid keys, whichever
+command reads the file, and every value is checked (type, range, choices) before any work
+starts.
 
 This module assembles the schema from the ``default_conf`` of the components it configures
 (renderer, features, labels, trainer, pose estimator) and holds the defaults of the sections
-that belong to no single component (``data``, ``eval``, ``sweep``), so that ``finetune``,
-``evaluation.run`` and ``sweep`` all import it and it imports none of them.
+that belong to no single component (``data``, ``eval``, ``sweep``, ``photos``), so that
+``finetune``, ``evaluation.run`` and ``sweep`` all import it and it imports none of them.
 """
 
 from __future__ import annotations
 
 import copy
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from adapt.data import FrozenFeatures
@@ -96,6 +97,14 @@ EVAL_CHECKS = {
 }
 
 
+#: ``adapt eval --photos`` (:mod:`adapt.evaluation.photos`).
+PHOTO_DEFAULTS: dict[str, Any] = {
+    "max_size": 1024,  # longer image side (px) for feature extraction; larger photos shrink
+    "seed": 0,  # seed of the pair draw per object and subset
+}
+
+PHOTO_CHECKS = {"max_size": Check("int", low=1, optional=True), "seed": Check("int", low=0)}
+
 SWEEP_DEFAULTS: dict[str, Any] = {
     "instances": [0, 10, 20, 30],  # training instances per fine-tune (0 = base, zero-shot)
     # None: lightglue, plus omniglue / superglue where checkpoints/base/<name> exists
@@ -152,16 +161,21 @@ def finetune_checks() -> dict[str, Check]:
 
 def eval_schema() -> dict[str, Any]:
     """The recipe schema of ``adapt eval`` / ``adapt sweep``: the fine-tuning sections
-    (:func:`finetune_schema`) with the full ``eval`` section and ``sweep``."""
+    (:func:`finetune_schema`) with the full ``eval`` section, ``sweep`` and ``photos``."""
     schema = finetune_schema()
     schema["eval"] = copy.deepcopy(EVAL_DEFAULTS)
     schema["sweep"] = copy.deepcopy(SWEEP_DEFAULTS)
+    schema["photos"] = copy.deepcopy(PHOTO_DEFAULTS)
     return schema
 
 
 def eval_checks() -> dict[str, Check]:
     """Value checks of :func:`eval_schema`: the fine-tuning sections' and ``eval``'s."""
-    return {**finetune_checks(), **prefixed("eval.", EVAL_CHECKS)}
+    return {
+        **finetune_checks(),
+        **prefixed("eval.", EVAL_CHECKS),
+        **prefixed("photos.", PHOTO_CHECKS),
+    }
 
 
 def recipe_schema() -> dict:
@@ -177,9 +191,20 @@ def recipe_checks() -> dict[str, Check]:
 def build_config(recipe: str | None, overrides: Sequence[str] | None = None) -> dict:
     """Defaults < recipe file < ``key=value`` overrides, checked against :func:`recipe_schema`
     (keys) and :func:`recipe_checks` (values)."""
+    return config_with(recipe, parse_overrides(list(overrides or [])))
+
+
+def config_with(recipe: str | None, overrides: Mapping[str, Any]) -> dict:
+    """:func:`build_config` with Python keyword overrides: whole sections
+    (``{"train": {"steps": 40}}``) or dotted keys (``{"train.steps": 40}``), values as given."""
+    nested: dict[str, Any] = {}
+    for key, value in overrides.items():
+        parts = key.split(".")
+        for p in reversed(parts[1:]):
+            value = {p: value}
+        nested = deep_update(nested, {parts[0]: value})
     conf = load_recipe(recipe) if recipe else {}
-    conf = deep_update(conf, parse_overrides(list(overrides or [])))
-    return check_values(merge(recipe_schema(), conf), recipe_checks())
+    return check_values(merge(recipe_schema(), deep_update(conf, nested)), recipe_checks())
 
 
 def finetune_part(conf: dict[str, Any]) -> dict[str, Any]:

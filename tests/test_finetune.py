@@ -108,14 +108,17 @@ def test_match_command_draws_matches(finished, tmp_path, capsys):
     img0, img1 = (str(ds.root / rec.files[f"image{v}"]) for v in (0, 1))
     out = tmp_path / "viz.png"
     assert main(["match", img0, img1, "--ckpt", str(tmp / "ckpt"), "--out", str(out)]) == 0
-    printed = re.fullmatch(r"(\d+) matches; picture: (.+)", capsys.readouterr().out.strip())
-    assert printed is not None and printed.group(2) == str(out)
+    printed = re.fullmatch(
+        r"(\d+) matches, (\d+) inliers; picture: (.+)", capsys.readouterr().out.strip()
+    )
+    assert printed is not None and printed.group(3) == str(out)
     n = int(printed.group(1))
     # The checkpoint run the way `adapt eval` runs it (its own feature cache and loader) on the
     # same pair: the command must print and draw exactly these matches.
     from adapt.data import MatchingPairs, collate
+    from adapt.evaluation.pose import PoseEstimator
     from adapt.evaluation.run import build_eval_config, load_eval_model
-    from adapt.viz import match_canvas
+    from adapt.viz import epipolar_inliers, match_canvas, pose_title, with_title_band
 
     conf = build_eval_config(None, [f"data.cache_dir={tmp_path / 'cache'}", "eval.device=cpu"])
     model = load_eval_model(str(tmp / "ckpt"), conf)
@@ -123,8 +126,12 @@ def test_match_command_draws_matches(finished, tmp_path, capsys):
     m0 = np.asarray(model.match(collate([item])))
     k0, k1 = item["keypoints0"].numpy(), item["keypoints1"].numpy()
     assert n == int((m0 >= 0).sum()) > 0
-    expected = match_canvas(read_image(Path(img0)), read_image(Path(img1)), k0[m0 >= 0],
-                            k1[m0[m0 >= 0]], title=f"ckpt: {n} matches")  # fmt: skip
+    p0, p1 = k0[m0 >= 0], k1[m0[m0 >= 0]]
+    # inliers of a fundamental matrix (no cameras known) green, outliers red
+    inliers = epipolar_inliers(p0, p1, PoseEstimator.default_conf["ransac_th_px"])
+    assert int(printed.group(2)) == int(inliers.sum()) > 0
+    canvas = match_canvas(read_image(Path(img0)), read_image(Path(img1)), p0, p1, inliers)
+    expected = with_title_band(canvas, pose_title("ckpt", n, inliers, None))
     np.testing.assert_array_equal(read_image(out), expected)
 
 

@@ -595,8 +595,10 @@ def run_eval(
     conf: dict[str, Any],
     out: str | Path,
     progress: bool = True,
+    draw: int = 0,
 ) -> dict[str, Any]:
-    """The whole ``adapt eval`` job; writes ``out/results.json`` and returns its content."""
+    """The whole ``adapt eval`` job; writes ``out/results.json`` and returns its content; with
+    ``draw > 0`` also ``out/matches/<subset>_<k>.png`` of the first ``draw`` pairs per subset."""
     start = time.time()
     conf = check_values(merge(eval_schema(), conf), eval_checks())
     parse_baselines(conf["eval"]["baselines"])  # fail fast on a bad spec
@@ -621,6 +623,10 @@ def run_eval(
                            progress)  # fmt: skip
     datasets = render_test_sets(meshes, objects, conf, progress)
     result, _ = evaluate_model(model, datasets, conf, progress)
+    if draw > 0:
+        from adapt.evaluation.pictures import draw_rendered_pairs
+
+        draw_rendered_pairs(model, datasets, conf, out / "matches", draw)
     protocol = model_protocol(model, conf)
     results = {
         "format": RESULTS_FORMAT,

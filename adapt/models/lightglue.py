@@ -172,6 +172,14 @@ class LightGlue(BaseMatcher):
         super().set_filter_threshold(threshold)
         self.net.conf.filter_threshold = self.conf["filter_threshold"]  # kornia's own matches
 
+    def set_confidence(self, depth_confidence: float, width_confidence: float) -> None:
+        """Change inference's early exit / point pruning (-1 turns one off); kornia reads both
+        at every forward, so the weights and the rest of the config are untouched."""
+        for key, value in (("depth_confidence", depth_confidence),
+                           ("width_confidence", width_confidence)):  # fmt: skip
+            self.conf[key] = float(value)
+            setattr(self.net.conf, key, float(value))
+
     # ------------------------------------------------------------------ inference (kornia)
     def _forward(self, data: dict[str, Tensor]) -> dict[str, Any]:
         for i in "01":
@@ -305,16 +313,19 @@ class LightGlue(BaseMatcher):
                 ),
             )
         km0, km1 = key_mask(mask0)[:, None], key_mask(mask1)[:, None]  # B x 1 x 1 x N
-        layers = []
+        layers, descriptors = [], []
         for i, layer in enumerate(net.transformers):
             d0 = layer.self_attn(d0, enc0, km0)
             d1 = layer.self_attn(d1, enc1, km1)
             d0, d1 = self._cross(layer.cross_attn, d0, d1, mask0, mask1, sel)
             if self.training or i == len(net.transformers) - 1:
                 layers.append(self._assign(net.log_assignment[i], d0, d1, mask0, mask1))
+            if self.training:  # the confidence heads' inputs (adapt.confidence)
+                descriptors.append((d0, d1))
         pred = match_outputs(layers[-1], self.conf["filter_threshold"], mask0, mask1)
         if self.training:
             pred["log_assignment_layers"] = layers
+            pred["descriptor_layers"] = descriptors
         return pred
 
     def loss(self, pred: dict[str, Any], gt: dict[str, Tensor]) -> dict[str, Tensor]:

@@ -1,0 +1,98 @@
+"""The Python API (`adapt.finetune`, `adapt.evaluate`, `adapt.load`) against the CLI, and the
+pictures of `adapt match` / `adapt eval --draw` (RANSAC inliers green, outliers red)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import adapt
+from adapt.cli import main
+from adapt.viz import GREEN, RED, draw_pose_matches, pose_title
+from synth.config import ConfigError
+from synth.dataset import read_image
+
+pytestmark = pytest.mark.usefixtures("single_thread")
+
+
+@pytest.fixture(scope="module")
+def meshes(demo_meshes) -> Path:
+    return demo_meshes  # read only: 1 training, 1 validation and 2 test objects
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_finetune) -> tuple[Path, Path, dict, dict]:
+    return tiny_finetune  # adapt.finetune(meshes=..., out=..., **dotted overrides)
+
+
+def test_finetune_from_python_uses_the_cli_config(trained):
+    from adapt.recipe import build_config
+
+    ckpt, cache, summary, tiny = trained
+    assert summary["steps"] == 2 and summary["out"] == str(ckpt)
+    card = json.loads((ckpt / "card.json").read_text())
+    words = [f"{k}={v}" for k, v in {**tiny, "data.cache_dir": cache}.items()]
+    cli = build_config("quick", words)  # what `adapt finetune ... key=value` builds
+    assert card["steps"] == 2 and card["recipe"]["train"]["steps"] == 2
+    assert {s: card["recipe"][s] for s in ("data", "render", "train")} == {
+        s: cli[s] for s in ("data", "render", "train")}  # fmt: skip
+
+
+def test_unknown_override_is_an_error(meshes, tmp_path):
+    with pytest.raises(ConfigError, match="stepz"):
+        adapt.finetune(meshes=meshes, out=tmp_path, progress=False, **{"train.stepz": 1})
+
+
+def test_evaluate_from_python_equals_the_cli(trained, meshes, tmp_path, monkeypatch):
+    ckpt, cache, _, tiny = trained
+    ev = {k: v for k, v in tiny.items() if k.startswith(("render.", "features."))}
+    ev.update({"eval.pairs_per_object": 1, "data.cache_dir": str(cache)})
+    drawn = []
+
+    def spy(image0, image1, p0, p1, inliers, rot_err, out, label=""):
+        drawn.append((Path(out).name.split("_")[0], label, len(p0), inliers, rot_err))
+        return draw_pose_matches(image0, image1, p0, p1, inliers, rot_err, out, label)
+
+    monkeypatch.setattr("adapt.viz.draw_pose_matches", spy)
+    res = adapt.evaluate(ckpt, out=tmp_path / "py", meshes=meshes, progress=False, draw=1, **ev)
+    args = ["eval", "--meshes", str(meshes), "--ckpt", str(ckpt), "--out", str(tmp_path / "cli"),
+            "--quiet", *(f"{k}={v}" for k, v in ev.items())]  # fmt: skip
+    assert main(args) == 0
+    cli = json.loads((tmp_path / "cli" / "results.json").read_text())
+    assert res["pairs"] == cli["pairs"] and res["config"] == cli["config"]
+    # one picture per subset, showing the outcome that results.json scores
+    assert sorted(p.name for p in (tmp_path / "py" / "matches").iterdir()) == [
+        "easy_01.png", "hard_01.png"]  # fmt: skip
+    rot = {(r["subset"], r["pair_id"]): r["rot_err"] for r in res["pairs"]}
+    assert len(drawn) == 2
+    for subset, label, n, inliers, rot_err in drawn:
+        expected = rot[(subset, label.split(" ")[0])]
+        assert rot_err == (np.inf if expected is None else pytest.approx(expected))
+        assert inliers is None or (len(inliers) == n and inliers.sum() <= n)
+
+
+def test_match_command_draws_inliers(trained, tmp_path, capsys):
+    ckpt, cache, _, _ = trained
+    img = next(cache.rglob("image0.png"))
+    out = tmp_path / "m.png"
+    assert main(["match", str(img), str(img.with_name("image1.png")), "--ckpt", str(ckpt),
+                 "--out", str(out)]) == 0  # fmt: skip
+    printed = capsys.readouterr().out
+    assert "matches" in printed and ("inliers" in printed or "no epipolar model" in printed)
+    assert read_image(out).shape[0] > read_image(img).shape[0]  # the pair below a title band
+
+
+def test_pose_pictures_colour_inliers_and_outliers(tmp_path):
+    img = np.zeros((40, 40, 3), np.uint8)
+    p = np.array([[5.0, 5.0], [30.0, 30.0]])
+    path = draw_pose_matches(img, img, p, p, np.array([True, False]), 3.25, tmp_path / "a.png")
+    pic = read_image(path)
+    assert (pic == GREEN).all(-1).any() and (pic == RED).all(-1).any()
+    pic = read_image(draw_pose_matches(img, img, p, p, None, np.inf, tmp_path / "b.png"))
+    assert not (pic == GREEN).all(-1).any() and (pic == RED).all(-1).any()
+    assert pose_title("x", 2, np.array([True, False]), 3.25) == (
+        "x: 2 matches, 1 inliers, rot. err 3.2 deg")  # fmt: skip
+    assert pose_title("x", 2, None, np.inf) == "x: 2 matches, pose failed"
