@@ -207,6 +207,8 @@ class EvalModel:
             "identity": self.identity,
             "guidance": self.features.guidance,
             "instances": (self.card or {}).get("instances"),
+            # the threshold chosen on validation, with the score of every grid value
+            "operating_point": self.validated,
         }
 
 
