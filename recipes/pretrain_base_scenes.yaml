@@ -15,7 +15,8 @@ data:
     val_pairs: {"15,45": 2, "60,90": 2}            # 8 validation scenes -> 32 pairs
 
 train:
-  steps: 1000
+  steps: 600                 # the shipped bases; validation F1 still rose: continue with
+                             # --resume train.steps=N
   lr: 1.0e-4
   lr_schedule: {type: exp, decay: 0.999, start: 500, warmup: 20}
   val_every: 100

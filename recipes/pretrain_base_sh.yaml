@@ -28,7 +28,7 @@ init:
   source: lightglue
 
 train:
-  steps: 400
+  steps: 200                 # the shipped bases (docs/results/pretrain_bases.md)
   batch_size: 2
   lr: 1.0e-4                 # warm start: below the 3e-4 of training from scratch
   lr_schedule: {type: exp, decay: 0.999, start: 200, warmup: 20}

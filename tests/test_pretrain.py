@@ -271,11 +271,14 @@ def test_shipped_base_loads_strictly(name):
             f"no shipped base checkpoint at {folder} (train one: docs/results/homography.md)"
         )
     assert sorted(p.name for p in folder.iterdir()) == ["best.safetensors", "card.json"]
-    assert (folder / "best.safetensors").stat().st_size < 8e6
+    assert (folder / "best.safetensors").stat().st_size < 40e6  # float16, paper size
     card = checkpoint_card(folder)
     assert card["matcher"]["name"] == name and card["guidance"] == "none"
     assert card["features"]["extractor"]["name"] == "aliked" and card["steps"] > 0
-    assert card["data"]["source"] == "homography" and card["data"]["images"]["kind"] == "skimage"
+    assert card["export"]["dtype"] == "float16" and card["total_steps"] >= card["steps"]
+    # every stage's data is recorded, and none is a target domain (no mesh folder of scans)
+    sources = [st["source"] for st in card["stages"]]
+    assert set(sources) <= {"homography", "scenes", "megadepth"} and sources
     model = build_matcher(card)
     entry = load_base(model, name, None)  # the default base, strictly
     assert Path(entry["path"]) == folder / "best.safetensors"

@@ -278,7 +278,11 @@ def test_bases_run_on_the_recipes_keypoints(same):
     from adapt.checkpoints import checkpoint_card, default_base
     from adapt.sweep import finetune_conf
 
-    conf = build_eval_config("quick", [f"sweep.same_keypoints={str(same).lower()}"])
+    # a keypoint count that no shipped base was pretrained with
+    conf = build_eval_config(
+        "quick",
+        [f"sweep.same_keypoints={str(same).lower()}", "features.extractor.max_keypoints=384"],
+    )
     split = split_objects([f"obj{i:02d}" for i in range(20)], conf)
     ft = finetune_conf(conf, "superglue", 3, split)
     card = checkpoint_card(default_base("superglue"))
