@@ -24,6 +24,10 @@ def _version() -> str:
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
+        "--threads", type=int, default=None,
+        help="torch/OpenCV threads (e.g. 1 per process when several run side by side)",
+    )  # fmt: skip
+    p.add_argument(
         "--recipe", help="YAML recipe (a path, or a name in recipes/ such as 'quick')", default=None
     )
     p.add_argument(
@@ -152,12 +156,6 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
         select_matcher,
     )
 
-    if args.threads is not None:
-        import cv2
-        import torch
-
-        torch.set_num_threads(args.threads)
-        cv2.setNumThreads(args.threads)
     conf = build_pretrain_config(args.recipe, args.overrides)
     if args.images is not None:
         conf["data"]["images"], conf["data"]["source"] = args.images, "homography"
@@ -316,9 +314,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from adapt.evaluation.run import build_eval_config
-    from adapt.sweep import run_sweep
+    from adapt.sweep import prepare_sweep, run_sweep
 
     conf = build_eval_config(args.recipe, list(args.overrides) + _eval_flags(args))
+    if args.prepare:
+        prepare_sweep(args.meshes, conf, args.out, progress=not args.quiet)
+        print("prepared: test, validation and training pairs and their features are cached")
+        return 0
     run_sweep(args.meshes, conf, args.out, progress=not args.quiet)
     print(f"report: {Path(args.out) / 'table.md'}")
     return 0
@@ -429,7 +431,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="test", help="with --evaluate: test | val")
     p.add_argument("--which", default="best", help="with --evaluate: best | last")
     p.add_argument("--eval-out", default=None, help="with --evaluate: write the JSON here")
-    p.add_argument("--threads", type=int, default=None, help="torch/OpenCV threads")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_config_args(p)
     p.set_defaults(func=_cmd_pretrain, recipe="pretrain_sh100")
@@ -508,6 +509,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pairs-per-object", type=int, default=None, help="test pairs per object")
     p.add_argument("--background", default=None, help="black | noise | white | images")
     p.add_argument("--device", default=None, help="evaluation device: auto | cpu | cuda")
+    p.add_argument(
+        "--prepare", action="store_true",
+        help="only render and extract what the sweep reads (then sweeps of disjoint "
+        "sweep.matchers can run side by side on the same --out)",
+    )  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_config_args(p)
     p.set_defaults(func=_cmd_sweep, recipe="quick")
@@ -632,6 +638,16 @@ def configure_cpu_runtime() -> None:
     torch.set_flush_denormal(True)
 
 
+def _set_threads(n: int) -> None:
+    import cv2
+    import torch
+
+    if n < 1:
+        raise ConfigError(f"--threads must be >= 1, got {n}")
+    torch.set_num_threads(n)
+    cv2.setNumThreads(n)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one command; every error becomes one line ``adapt CMD: error: ...`` (a traceback
     only with ``--debug``): exit 2 for bad input, 1 for a failure of the run, 130 on Ctrl-C."""
@@ -639,6 +655,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if getattr(args, "threads", None) is not None:
+            _set_threads(args.threads)
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print(f"adapt {args.command}: interrupted", file=sys.stderr)

@@ -53,8 +53,10 @@ from adapt.evaluation.run import (
     validate_threshold,
     write_json,
 )
+from adapt.data import MatchingPairs
 from adapt.recipe import eval_schema, finetune_part, recipe_schema
 from synth.config import merge
+from synth.gt import KeypointLabeler
 from synth.outputs import check_output_dir
 
 log = logging.getLogger("adapt.sweep")
@@ -414,28 +416,44 @@ def _draw_matches(
 
 
 # ----------------------------------------------------------------------------- main entry
-def run_sweep(
-    meshes: str | Path, conf: dict[str, Any], out: str | Path, progress: bool = True
-) -> dict[str, Any]:
-    """The whole sweep; writes ``out/results.json`` and the report, returns the results."""
-    from adapt.checkpoints import default_base
-    from adapt.report import write_report
+@dataclass
+class SweepPlan:
+    """What a sweep will run: the merged config, the split and the fine-tune configs."""
 
-    start = time.time()
+    conf: dict[str, Any]
+    instances: list[int]
+    matchers: list[str]
+    baselines: list[str]
+    split: Split
+    by_id: dict[str, Any]
+    ft_confs: dict[tuple[str, int], dict[str, Any]]
+
+    @property
+    def test_objects(self) -> list[Any]:
+        return [self.by_id[i] for i in self.split.test]
+
+    @property
+    def val_objects(self) -> list[Any]:
+        return [self.by_id[i] for i in self.split.val]
+
+    def run_folder(self, out: Path, matcher: str, n: int) -> Path:
+        ft = self.ft_confs[(matcher, n)]
+        return out / "runs" / f"{model_key(matcher, n)}-{stable_hash(recipe_identity(ft), 8)}"
+
+
+def plan_sweep(meshes: Path, conf: dict[str, Any]) -> SweepPlan:
+    """Check the config, split the objects and build every fine-tune config (no rendering)."""
+    from adapt.checkpoints import default_base
+
     conf = merge(eval_schema(), conf)
     if conf["sweep"]["same_keypoints"] and conf["eval"]["max_keypoints"] is None:
         conf["eval"]["max_keypoints"] = conf["features"]["extractor"].get("max_keypoints")
-    meshes, out = Path(meshes), Path(out)
     instances = _check_instances(conf)
     matchers = sweep_matchers(conf)
     baselines = list(conf["sweep"]["baselines"] or [])
     bad = [b for b in baselines if b not in BASELINE_MATCHERS]
     if bad:
         raise SweepError(f"unknown sweep.baselines {bad}; valid: {', '.join(BASELINE_MATCHERS)}")
-    check_output_dir(out, "--out")
-    check_output_dir(conf["data"]["cache_dir"], "data.cache_dir")
-    out.mkdir(parents=True, exist_ok=True)
-
     records = scan_loadable(meshes, conf)
     train_cat, data_cat = conf["sweep"]["train_category"], conf["data"]["category"]
     if train_cat is not None and data_cat not in (None, train_cat):
@@ -460,13 +478,65 @@ def run_sweep(
     for m in matchers:
         default_base(m)
     ft_confs = {(m, n): finetune_conf(conf, m, n, split) for m in matchers for n in instances if n}
-    by_id = {r.mesh_id: r for r in records}
-    test_objs = [by_id[i] for i in split.test]
     print(
         f"sweep: {len(split.test)} test objects, {len(split.train_pool)} training pool, "
         f"{len(split.val)} validation, {len(split.tune)} tuning; matchers "
         f"{', '.join(matchers)}; instances {instances}"
     )
+    return SweepPlan(
+        conf, instances, matchers, baselines, split, {r.mesh_id: r for r in records}, ft_confs
+    )
+
+
+def prepare_sweep(
+    meshes: str | Path, conf: dict[str, Any], out: str | Path, progress: bool = True
+) -> SweepPlan:
+    """Render and extract everything the sweep will read, then stop (``adapt sweep --prepare``).
+
+    Test pairs with every matcher's features, the validation pairs of the zero-shot operating
+    points, and the training and validation pairs of each matcher's largest fine-tune (the
+    smaller ones are nested in it). Afterwards the cache is only read, so sweeps of disjoint
+    ``sweep.matchers`` may run side by side on the same ``--out``; a last run with all matchers
+    then writes the joint report from their cached fine-tunes and evaluations.
+    """
+    from adapt.finetune import FinetuneJob
+
+    meshes, out = Path(meshes), Path(out)
+    check_output_dir(out, "--out")
+    check_output_dir(conf["data"]["cache_dir"], "data.cache_dir")
+    plan = plan_sweep(meshes, conf)
+    datasets = render_test_sets(meshes, plan.test_objects, plan.conf, progress)
+    bank = FeatureBank(features_cache_dir(plan.conf), plan.conf["eval"]["device"])
+    labeler = KeypointLabeler(plan.conf["labels"])
+    for m in plan.baselines + plan.matchers:
+        model = load_eval_model(m, plan.conf, bank)
+        MatchingPairs(list(datasets), model.features, labeler).precompute(
+            progress, desc=f"features (test, {m})"
+        )
+    largest = plan.instances[-1]
+    for m in plan.matchers:
+        if largest:
+            folder = plan.run_folder(out, m, largest)
+            FinetuneJob(meshes, plan.ft_confs[(m, largest)], folder, resume=True,
+                        progress=progress).prepare()  # fmt: skip
+    return plan
+
+
+def run_sweep(
+    meshes: str | Path, conf: dict[str, Any], out: str | Path, progress: bool = True
+) -> dict[str, Any]:
+    """The whole sweep; writes ``out/results.json`` and the report, returns the results."""
+    from adapt.report import write_report
+
+    start = time.time()
+    meshes, out = Path(meshes), Path(out)
+    check_output_dir(out, "--out")
+    check_output_dir(conf["data"]["cache_dir"], "data.cache_dir")
+    plan = plan_sweep(meshes, conf)
+    conf, instances, matchers, baselines = plan.conf, plan.instances, plan.matchers, plan.baselines
+    split, by_id, ft_confs = plan.split, plan.by_id, plan.ft_confs
+    out.mkdir(parents=True, exist_ok=True)
+    test_objs = plan.test_objects
     datasets = render_test_sets(meshes, test_objs, conf, progress)
     test_records = [r for d in datasets for r in d.records]
     test_key = {
@@ -476,19 +546,19 @@ def run_sweep(
     viz_ids = _pick_viz(test_records, int(conf["sweep"]["viz_pairs"]), int(conf["sweep"]["seed"]))
     bank = FeatureBank(features_cache_dir(conf), conf["eval"]["device"])
 
-    plan: list[tuple[str, int | None]] = [(b, None) for b in baselines]
-    plan += [(m, n) for m in matchers for n in instances]
+    todo: list[tuple[str, int | None]] = [(b, None) for b in baselines]
+    todo += [(m, n) for m in matchers for n in instances]
     models: list[dict[str, Any]] = []
     viz: dict[str, dict[str, Any]] = {}
     estimator = ""
-    for matcher, n in plan:
+    for matcher, n in todo:
         key = model_key(matcher, n)
         print(f"[{key}]")
         ft_info = None
         spec = matcher
         if n:
             ft = ft_confs[(matcher, n)]
-            folder = out / "runs" / f"{key}-{stable_hash(recipe_identity(ft), 8)}"
+            folder = plan.run_folder(out, matcher, n)
             status = ensure_finetune(meshes, ft, folder, progress)
             card = json.loads((folder / "card.json").read_text())
             ft_info = {

@@ -227,7 +227,12 @@ def shard_manifest_path(root: Path, shard: int, num_shards: int) -> Path:
 def write_manifest(path: Path, records: Iterable[PairRecord]) -> int:
     ordered = sorted(records, key=lambda r: r.pair_id)
     lines = [json.dumps(r.to_json(), sort_keys=True) for r in ordered]
-    atomic_write_bytes(Path(path), ("\n".join(lines) + ("\n" if lines else "")).encode())
+    data = ("\n".join(lines) + ("\n" if lines else "")).encode()
+    path = Path(path)
+    # An unchanged manifest is left alone: a fully cached folder is then only read, so
+    # processes that share it (parallel sweeps after `adapt sweep --prepare`) never write it.
+    if not (path.is_file() and path.read_bytes() == data):
+        atomic_write_bytes(path, data)
     return len(lines)
 
 

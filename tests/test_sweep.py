@@ -314,3 +314,24 @@ def test_resolution_from_the_measured_paired_se(swept):
     assert measured["pairs_needed_2"] == math.ceil(2 * (2 * 50.0 / 2.0) ** 2)
     assert "2 points need 5000 pairs" in table_markdown(rows)
     assert zero["kind"] == "zero-shot" and tuned["kind"] == "fine-tuned"
+
+
+def test_prepare_caches_everything_the_sweep_reads(demo_meshes, tmp_path, capsys):
+    meshes = tmp_path / "meshes"
+    shutil.copytree(demo_meshes, meshes)
+    out, cache = tmp_path / "report", tmp_path / "cache"
+    args = sweep_args(meshes, out, cache)
+    assert main(args + ["--prepare"]) == 0
+    assert "prepared" in capsys.readouterr().out
+    assert not (out / "results.json").exists() and not (out / "runs").exists()
+
+    def cache_files() -> dict[str, int]:
+        return {str(p.relative_to(cache)): p.stat().st_mtime_ns
+                for p in cache.rglob("*") if p.is_file()}  # fmt: skip
+
+    prepared = cache_files()
+    assert any("features" in k for k in prepared) and any("renders" in k for k in prepared)
+    assert main(args) == 0
+    # the sweep read the cache only: no render, no feature computed or rewritten
+    assert cache_files() == prepared
+    assert (out / "results.json").is_file()
