@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from adapt.data import MatchingPairs
 from adapt.evaluation.run import (
     BASELINE_MATCHERS,
     FeatureBank,
@@ -53,7 +54,6 @@ from adapt.evaluation.run import (
     validate_threshold,
     write_json,
 )
-from adapt.data import MatchingPairs
 from adapt.recipe import eval_schema, finetune_part, recipe_schema
 from synth.config import merge
 from synth.gt import KeypointLabeler
