@@ -584,12 +584,22 @@ def evaluate_checkpoint(
         "checkpoint": str(ckpt),
         "which": which,
         "matcher": card["matcher"]["name"],
-        "trained_on": ((card.get("data") or {}).get("homography") or {}).get("preset"),
+        "trained_on": trained_on(card),
         "split": split,
         "data": desc,
         "metrics": metrics,
         "seconds": round(time.time() - t, 2),
     }
+
+
+def trained_on(card: dict[str, Any]) -> str:
+    """The training data of a pretrained card in words: its stages in order (``sh100, then
+    scenes``), else the homography preset or the data source of a single-stage run."""
+    stages = card.get("stages") or []
+    if stages:
+        return ", then ".join(str(s.get("preset") or s.get("source") or "?") for s in stages)
+    data = card.get("data") or {}
+    return str((data.get("homography") or {}).get("preset") or data.get("source") or "unknown")
 
 
 def export_checkpoint(

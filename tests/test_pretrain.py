@@ -378,3 +378,14 @@ def test_megadepth_fake_scene(tmp_path):
     k0, k1 = item["keypoints0"].numpy()[pos], item["keypoints1"].numpy()[g0[pos]]
     assert np.linalg.norm(warp_points_h(k0, Hr) - k1, axis=1).max() < 3.0 + 0.5
     assert (g0 == -1).sum() > 0  # keypoints that leave the other view
+
+
+def test_trained_on_names_every_stage():
+    from adapt.pretrain import trained_on
+
+    staged = {"stages": [{"source": "homography", "preset": "sh100"}, {"source": "scenes"}]}
+    assert trained_on(staged) == "sh100, then scenes"
+    assert (
+        trained_on({"data": {"source": "homography", "homography": {"preset": "sh200"}}}) == "sh200"
+    )
+    assert trained_on({"data": {"source": "megadepth"}}) == "megadepth"
