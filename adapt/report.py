@@ -31,7 +31,12 @@ from typing import Any
 import numpy as np
 
 from adapt.evaluation.evaluate import THRESHOLDS, metric_heading
-from adapt.evaluation.metrics import paired_difference, pairs_needed, resolvable_difference
+from adapt.evaluation.metrics import (
+    clustered_difference,
+    paired_difference,
+    pairs_needed,
+    resolvable_difference,
+)
 from adapt.evaluation.run import dump_json, restore_pairs, row_key, subset_order, summarise
 from adapt.protocol import recorded_protocol, require_same_protocol
 
@@ -201,6 +206,159 @@ def compute_gains(results: dict[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
+def mean_success_by_pair(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Per pair key: the mean over :data:`THRESHOLDS` of 0/1 rotation success (the per-pair
+    outcome behind a mean of acc@5/10/20)."""
+    by = [success_by_pair(rows, th) for th in THRESHOLDS]
+    return {k: float(np.mean([b[k] for b in by])) for k in by[0]} if by else {}
+
+
+def _object_of(key: str) -> str:
+    return key.split(":", 1)[-1].rsplit("/", 1)[0]
+
+
+def mean_gains(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """Gain of every fine-tuned model over its zero-shot row in the mean of acc@5/10/20 (rotation),
+    per subset and ``all``: ``gain`` (points), its paired ``se`` and object-clustered
+    ``se_objects`` (:func:`clustered_difference`), ``relative`` (% of the zero-shot mean),
+    ``resolved`` (``|gain| > 2 se``), and ``below_zero_shot``: the thresholds whose cell lies
+    below the zero-shot cell by more than one paired SE (the "do no harm" check)."""
+    per_threshold = compute_gains(results)
+    out = []
+    for m in results["models"]:
+        z = _zero_shot(results, m["matcher"])
+        if m["kind"] != "fine-tuned" or z is None:
+            continue
+        for subset in [*_subsets(results), "all"]:
+            a = mean_success_by_pair([p for p in z["pairs"] if subset in ("all", p["subset"])])
+            b = mean_success_by_pair([p for p in m["pairs"] if subset in ("all", p["subset"])])
+            ids = sorted(set(a) & set(b))
+            if not ids:
+                continue
+            pa, pb = [a[i] for i in ids], [b[i] for i in ids]
+            d = paired_difference(pa, pb)
+            c = clustered_difference(pa, pb, [_object_of(i) for i in ids])
+            z_mean = 100.0 * float(np.mean(pa))
+            se = 100.0 * d["se"] if math.isfinite(d["se"]) else None
+            below = [
+                g["threshold"] for g in per_threshold
+                if g["model"] == m["key"] and g["subset"] == subset and g["se"] is not None
+                and g["gain"] < -g["se"]
+            ]  # fmt: skip
+            out.append(
+                {
+                    "model": m["key"],
+                    "matcher": m["matcher"],
+                    "instances": m["instances"],
+                    "subset": subset,
+                    "n": d["n"],
+                    "acc_zero_shot": z_mean,
+                    "gain": 100.0 * d["mean"],
+                    "se": se,
+                    "se_objects": 100.0 * c["se"] if math.isfinite(c["se"]) else None,
+                    "relative": 100.0 * d["mean"] * 100.0 / z_mean if z_mean > 0 else None,
+                    "resolved": se is not None and abs(100.0 * d["mean"]) > RESOLUTION_Z * se,
+                    "below_zero_shot": below,
+                }
+            )
+    return out
+
+
+def _paper_relative(matcher: str, n: int, subset: str, th: int) -> float | None:
+    rows = PAPER_FINETUNE.get(matcher, {})
+    if n not in rows or 0 not in rows:
+        return None
+    z, v = rows[0].get(subset, {}).get(th), rows[n].get(subset, {}).get(th)
+    return None if not z or v is None else 100.0 * (v - z) / z
+
+
+def adaptation_contrast(
+    results: dict[str, Any], a: str = "omniglue", b: str = "superglue"
+) -> list[dict[str, Any]]:
+    """Which matcher adapts more readily: for every #instances that both ``a`` and ``b`` were
+    fine-tuned with, per subset, both mean gains (:func:`mean_gains`) and their difference
+    ``a - b`` with its paired SE (per pair: ``(a_ft - a_zs) - (b_ft - b_zs)`` of the mean
+    success over the thresholds; the same test pairs for all four models), plus both relative
+    gains at 5 deg beside the paper's."""
+    by_key = {m["key"]: m for m in results["models"]}
+    gains = {(g["matcher"], g["instances"], g["subset"]): g for g in mean_gains(results)}
+    za, zb = _zero_shot(results, a), _zero_shot(results, b)
+    out = []
+    if za is None or zb is None:
+        return out
+    ns = sorted({g[1] for g in gains if g[0] == a} & {g[1] for g in gains if g[0] == b})
+    for n in ns:
+        fa = next(m for m in by_key.values() if m["matcher"] == a and m["instances"] == n)
+        fb = next(m for m in by_key.values() if m["matcher"] == b and m["instances"] == n)
+        for subset in [*_subsets(results), "all"]:
+            ga, gb = gains.get((a, n, subset)), gains.get((b, n, subset))
+            if ga is None or gb is None:
+                continue
+            sel = [
+                mean_success_by_pair([p for p in mm["pairs"] if subset in ("all", p["subset"])])
+                for mm in (za, fa, zb, fb)
+            ]
+            ids = sorted(set.intersection(*(set(x) for x in sel)))
+            da = [sel[1][i] - sel[0][i] for i in ids]
+            db = [sel[3][i] - sel[2][i] for i in ids]
+            d = paired_difference(db, da)
+            se = 100.0 * d["se"] if math.isfinite(d["se"]) else None
+            rel5 = {}
+            for name, zz, ff in ((a, za, fa), (b, zb, fb)):
+                g = paired_gain(
+                    [p for p in zz["pairs"] if subset in ("all", p["subset"])],
+                    [p for p in ff["pairs"] if subset in ("all", p["subset"])], THRESHOLDS[0],
+                )  # fmt: skip
+                rel5[name] = g["relative"]
+            out.append(
+                {
+                    "instances": n,
+                    "subset": subset,
+                    "n": d["n"],
+                    "gain": {a: ga["gain"], b: gb["gain"]},
+                    "se": {a: ga["se"], b: gb["se"]},
+                    "difference": 100.0 * d["mean"],
+                    "difference_se": se,
+                    "resolved": se is not None and abs(100.0 * d["mean"]) > RESOLUTION_Z * se,
+                    "relative_at_5": rel5,
+                    "paper_relative_at_5": {
+                        name: _paper_relative(name, n, subset, THRESHOLDS[0]) for name in (a, b)
+                    },
+                }
+            )
+    return out
+
+
+def adaptation_verdict(contrast: list[dict[str, Any]], a: str = "omniglue",
+                       b: str = "superglue") -> str:  # fmt: skip
+    """One plain sentence per subset at the largest #instances of :func:`adaptation_contrast`."""
+    if not contrast:
+        return (
+            f"{label(a)} and {label(b)} were not both fine-tuned with the same #instances, so "
+            "this sweep cannot say which adapts more readily."
+        )
+    n = max(c["instances"] for c in contrast)
+    parts = []
+    for c in contrast:
+        if c["instances"] != n or c["subset"] == "all":
+            continue
+        diff, se = c["difference"], c["difference_se"]
+        sub = label_subset(c["subset"])
+        gains = f"{label(a)} {c['gain'][a]:+.1f}, {label(b)} {c['gain'][b]:+.1f} points"
+        if c["resolved"]:
+            who = label(a) if diff > 0 else label(b)
+            parts.append(
+                f"{sub}: {who} gains more ({gains}; difference {diff:+.1f} +- {se:.1f}, "
+                "resolved at 2 SE)"
+            )
+        else:
+            parts.append(
+                f"{sub}: no resolved difference ({gains}; difference {diff:+.1f} +- "
+                f"{_f(se)}, below 2 SE)"
+            )
+    return f"At {n} instances, in the mean of acc@5/10/20 (rotation): " + "; ".join(parts) + "."
+
+
 def resolution(
     results: dict[str, Any], gains: list[dict[str, Any]] | None = None
 ) -> dict[str, Any]:
@@ -252,6 +410,10 @@ def _f(v: Any, nd: int = 1, sign: bool = False) -> str:
 
 
 # ----------------------------------------------------------------------------- table.md
+def _pct(v: Any) -> str:
+    return "-" if v is None else f"{_f(v, 0, sign=True)}%"
+
+
 def _model_name(m: dict[str, Any]) -> str:
     if m["kind"] == "baseline":
         return f"{label(m['matcher'])} (ours, reference)"
@@ -371,6 +533,7 @@ def table_markdown(results: dict[str, Any]) -> str:
         "",
         *_accuracy_table(results, cols, "acc_max"),
         "",
+        *_adaptation_lines(results),
         "## What the test set resolves",
         "",
         f"Gains are paired (the same test pairs before and after fine-tuning): the standard "
@@ -429,6 +592,58 @@ def table_markdown(results: dict[str, Any]) -> str:
     lines += ["", f"Seeds: {seeds}; every number and the full config are in results.json and "
               "results.csv.", ""]  # fmt: skip
     return "\n".join(lines)
+
+
+def _adaptation_lines(results: dict[str, Any]) -> list[str]:
+    """table.md's section on the mean gains, the do-no-harm check and OG against SG."""
+    mg = mean_gains(results)
+    if not mg:
+        return []
+    lines = [
+        "## Mean gains and harm",
+        "",
+        "Gain in the mean of rot acc@5/10/20 over the same model's zero-shot row (points +- "
+        "paired SE; object-clustered SE in brackets; relative to the zero-shot mean). "
+        "'below zero-shot' lists the thresholds whose cell is lower than zero-shot by more than "
+        "one paired SE.",
+        "",
+        "| model | subset | zero-shot mean | gain | relative | resolved (2 SE) | below zero-shot |",
+        "|---|---|---:|---|---:|---|---|",
+    ]
+    for g in mg:
+        below = ", ".join(f"@{t}" for t in g["below_zero_shot"]) or "none"
+        lines.append(
+            f"| {g['model']} | {label_subset(g['subset'])} | {_f(g['acc_zero_shot'])} | "
+            f"{_f(g['gain'], sign=True)} +- {_f(g['se'])} ({_f(g['se_objects'])}) | "
+            f"{_pct(g['relative'])} | {'yes' if g['resolved'] else 'no'} | {below} |"
+        )
+    contrast = adaptation_contrast(results)
+    swept = {m["matcher"] for m in results["models"] if m["kind"] == "fine-tuned"}
+    if not {"omniglue", "superglue"} <= swept:
+        return lines + [""]
+    lines += ["", "## Does OmniGlue adapt more readily than SuperGlue?", ""]
+    if contrast:
+        lines += [
+            "Difference of the two mean gains (OmniGlue - SuperGlue, points +- paired SE over "
+            "the same test pairs), and the relative gains at 5 deg beside the paper's:",
+            "",
+            "| #train | subset | OmniGlue gain | SuperGlue gain | difference | rel. @5 OG / SG "
+            "| paper rel. @5 OG / SG |",
+            "|---:|---|---|---|---|---|---|",
+        ]
+        for c in contrast:
+            og, sg = "omniglue", "superglue"
+            lines.append(
+                f"| {c['instances']} | {label_subset(c['subset'])} | "
+                f"{_f(c['gain'][og], sign=True)} +- {_f(c['se'][og])} | "
+                f"{_f(c['gain'][sg], sign=True)} +- {_f(c['se'][sg])} | "
+                f"{_f(c['difference'], sign=True)} +- {_f(c['difference_se'])} | "
+                f"{_pct(c['relative_at_5'][og])} / {_pct(c['relative_at_5'][sg])} | "
+                f"{_pct(c['paper_relative_at_5'][og])} / {_pct(c['paper_relative_at_5'][sg])} |"
+            )
+        lines.append("")
+    lines += [adaptation_verdict(contrast), ""]
+    return lines
 
 
 def label_subset(s: str) -> str:

@@ -335,3 +335,64 @@ def test_prepare_caches_everything_the_sweep_reads(demo_meshes, tmp_path, capsys
     # the sweep read the cache only: no render, no feature computed or rewritten
     assert cache_files() == prepared
     assert (out / "results.json").is_file()
+
+
+def _fake_rows(successes: list[bool], subset: str = "easy") -> list[dict]:
+    # rot_err 1 deg succeeds at every threshold, 90 deg fails at every threshold
+    return [
+        {"subset": subset, "pair_id": f"obj{i % 4}/{i:04d}", "mesh_id": f"obj{i % 4}",
+         "category": f"obj{i % 4}", "rot_err": 1.0 if ok else 90.0, "trans_err": 1.0,
+         "max_err": 1.0 if ok else 90.0, "failed": False, "near_identity": False,
+         "angle_deg": 30.0, "n_matches": 10, "n_inliers": 10, "n_correct": 5, "n_gt": 5,
+         "n_predicted": 10}
+        for i, ok in enumerate(successes)
+    ]  # fmt: skip
+
+
+def test_report_says_which_matcher_adapts_more(swept, tmp_path):
+    from adapt.report import (
+        _paper_relative,
+        adaptation_contrast,
+        adaptation_verdict,
+        mean_gains,
+        table_markdown,
+    )
+
+    _, out, _ = swept
+    results = json.loads((out / "results.json").read_text())
+    template = next(m for m in results["models"] if m["key"] == "lightglue-n0")
+    n = 40
+    outcomes = {  # OG: 10 -> 30 of 40 pairs; SG: 10 -> 12; zero-shot rows alike
+        ("omniglue", 0): [i < 10 for i in range(n)],
+        ("omniglue", 1): [i < 30 for i in range(n)],
+        ("superglue", 0): [i < 10 for i in range(n)],
+        ("superglue", 1): [i < 12 for i in range(n)],
+    }
+    models = []
+    for (matcher, k), ok in outcomes.items():
+        rows = _fake_rows(ok)
+        models.append({**template, "key": f"{matcher}-n{k}", "matcher": matcher, "instances": k,
+                       "kind": "zero-shot" if k == 0 else "fine-tuned", "pairs": rows,
+                       "summary": summarise(restore_pairs(rows)),
+                       "protocol": template.get("protocol")})  # fmt: skip
+    results["models"] = models
+    gains = {(g["model"], g["subset"]): g for g in mean_gains(results)}
+    assert gains[("omniglue-n1", "easy")]["gain"] == pytest.approx(50.0)
+    assert gains[("superglue-n1", "easy")]["gain"] == pytest.approx(5.0)
+    assert gains[("superglue-n1", "easy")]["below_zero_shot"] == []
+    (c,) = [c for c in adaptation_contrast(results) if c["subset"] == "easy"]
+    # per pair: OG gains on pairs 10..29, SG on 10..11: difference on pairs 12..29 = 18/40
+    assert c["difference"] == pytest.approx(45.0)
+    d = np.array([1.0 if 12 <= i < 30 else 0.0 for i in range(n)])
+    assert c["difference_se"] == pytest.approx(100 * d.std(ddof=1) / np.sqrt(n))
+    assert c["resolved"] and c["relative_at_5"]["omniglue"] == pytest.approx(200.0)
+    assert c["paper_relative_at_5"]["omniglue"] is None  # the paper has no 1-instance row
+    assert _paper_relative("omniglue", 30, "easy", 5) == pytest.approx(100 * (45.8 - 38.4) / 38.4)
+    verdict = adaptation_verdict(adaptation_contrast(results))
+    assert "Easy: OmniGlue gains more" in verdict
+    assert "Does OmniGlue adapt more readily" in table_markdown(results)
+
+    # a fine-tune that loses 5 of 40 pairs is flagged below its zero-shot row
+    results["models"][3]["pairs"] = _fake_rows([i < 5 for i in range(n)])
+    g = {(g["model"], g["subset"]): g for g in mean_gains(results)}[("superglue-n1", "easy")]
+    assert g["gain"] == pytest.approx(-12.5) and g["below_zero_shot"] == [5, 10, 20]
