@@ -25,10 +25,14 @@ interrupted sweep resumes where it stopped.
 
 from __future__ import annotations
 
+import contextlib
 import datetime
+import fcntl
 import json
 import logging
+import os
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -294,14 +298,54 @@ def ensure_finetune(
     if state == "finished":
         print(f"  reusing finished fine-tune {folder}")
         return {"reused": True, "seconds": 0.0}
-    print(f"  fine-tuning into {folder}" + (" (resuming)" if state == "partial" else ""))
-    start = time.time()
-    job = FinetuneJob(meshes, ft_conf, folder, resume=state == "partial", progress=progress)
-    job.prepare()
-    job.fit()
+    with training_lock(folder):
+        state = run_state(folder, ft_conf)  # another sweep may have finished it meanwhile
+        if state == "finished":
+            print(f"  reusing finished fine-tune {folder}")
+            return {"reused": True, "seconds": 0.0}
+        print(f"  fine-tuning into {folder}" + (" (resuming)" if state == "partial" else ""))
+        start = time.time()
+        job = FinetuneJob(meshes, ft_conf, folder, resume=state == "partial", progress=progress)
+        job.prepare()
+        job.fit()
     if run_state(folder, ft_conf) != "finished":
         raise SweepError(f"the fine-tune in {folder} did not finish; rerun the sweep to resume")
     return {"reused": False, "seconds": round(time.time() - start, 3)}
+
+
+@contextlib.contextmanager
+def training_lock(folder: Path) -> Iterator[None]:
+    """Hold ``folder/.training.lock`` while this process trains into ``folder``.
+
+    Two sweeps on one ``--out`` (side by side after ``--prepare``) must never resume the same
+    checkpoint at once; the second one fails at once with what to do instead. The lock is an
+    OS file lock, so a killed process leaves nothing stale behind.
+
+    Raises:
+        SweepError: another process holds the lock.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / ".training.lock"
+    with open(path, "a+") as f:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as e:
+            f.seek(0)
+            holder = f.read().strip() or "another process"
+            raise SweepError(
+                f"{folder} is being trained by {holder}; run sweeps with disjoint "
+                "sweep.matchers or sweep.instances side by side, or wait for it to finish"
+            ) from e
+        f.seek(0)
+        f.truncate()
+        f.write(f"pid {os.getpid()}")
+        f.flush()
+        try:
+            yield
+        finally:
+            f.seek(0)
+            f.truncate()
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
 
 
 # ----------------------------------------------------------------------------- models

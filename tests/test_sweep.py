@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import re
 import shutil
 from pathlib import Path
@@ -396,3 +397,16 @@ def test_report_says_which_matcher_adapts_more(swept, tmp_path):
     results["models"][3]["pairs"] = _fake_rows([i < 5 for i in range(n)])
     g = {(g["model"], g["subset"]): g for g in mean_gains(results)}[("superglue-n1", "easy")]
     assert g["gain"] == pytest.approx(-12.5) and g["below_zero_shot"] == [5, 10, 20]
+
+
+def test_one_fine_tune_folder_is_trained_by_one_process_at_a_time(tmp_path):
+    from adapt.sweep import training_lock
+
+    folder = tmp_path / "runs" / "lightglue-n10-abc"
+    with training_lock(folder):
+        assert (folder / ".training.lock").read_text() == f"pid {os.getpid()}"
+        with pytest.raises(SweepError, match="being trained by pid"):
+            with training_lock(folder):
+                pass
+    with training_lock(folder):  # released: a later sweep (or a rerun) takes it again
+        pass
