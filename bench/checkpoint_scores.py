@@ -1,0 +1,106 @@
+"""Score every saved checkpoint of a fine-tune on a sweep's *tuning* objects (not a test).
+
+Each checkpoint (and the base it started from) gets its own match threshold, chosen by the
+fine-tunes' rule (adapt.evaluation.operating_point) on the sweep's validation objects, and is
+then scored on test-style pairs of the tuning objects, which no fine-tune trains on and which
+are not test objects. It answers whether the validation set picked the right checkpoint, and so
+whether recipe changes (validation size, steps, lr) are worth trying, without looking at the
+test objects.
+
+    .venv/bin/python bench/checkpoint_scores.py --meshes ../shared/meshes/ycb \\
+        --split runs/sweep_ycb_v2/results.json --run runs/sweep_ycb_v2/runs/omniglue-n30-XXXX \\
+        --pairs-per-object 8 --out runs/checkpoint_scores/omniglue-n30.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from adapt.evaluation.run import (
+    FeatureBank,
+    build_eval_config,
+    evaluate_model,
+    features_cache_dir,
+    load_eval_model,
+    render_test_sets,
+    scan_loadable,
+    validate_threshold,
+)
+
+
+def checkpoint_folder(run: Path, weights: Path, into: Path) -> Path:
+    """A folder that ``load_eval_model`` reads as this one checkpoint, without a chosen
+    operating point (so the threshold is chosen for these weights)."""
+    into.mkdir(parents=True)
+    card = json.loads((run / "card.json").read_text())
+    card.pop("operating_point", None)
+    (into / "card.json").write_text(json.dumps(card))
+    shutil.copy(weights, into / "best.safetensors")
+    return into
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--meshes", required=True)
+    ap.add_argument("--split", required=True, help="a sweep's results.json (its 'split')")
+    ap.add_argument("--run", required=True, help="a fine-tune folder (with checkpoints/)")
+    ap.add_argument("--pairs-per-object", type=int, default=8)
+    ap.add_argument("--recipe", default="quick")
+    ap.add_argument("--out", required=True, help="JSON file for the scores")
+    args = ap.parse_args()
+
+    split = json.loads(Path(args.split).read_text())["split"]
+    run = Path(args.run)
+    conf = build_eval_config(args.recipe, [f"eval.pairs_per_object={args.pairs_per_object}"])
+    conf["eval"]["max_keypoints"] = conf["features"]["extractor"]["max_keypoints"]
+    by_id = {r.mesh_id: r for r in scan_loadable(args.meshes, conf)}
+    tune = [by_id[i] for i in split["tune"]]
+    val = [by_id[i] for i in split["val"]]
+    datasets = render_test_sets(args.meshes, tune, conf, True)
+    bank = FeatureBank(features_cache_dir(conf), conf["eval"]["device"])
+    card = json.loads((run / "card.json").read_text())
+    candidates = {"base": None}
+    for w in sorted((run / "checkpoints").glob("last-*.safetensors")):
+        candidates[f"step {int(w.name.split('-')[1])}"] = w
+    scores = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, weights in candidates.items():
+            spec = (
+                card["matcher"]["name"]
+                if weights is None
+                else str(checkpoint_folder(run, weights, Path(tmp) / name.replace(" ", "_")))
+            )
+            model = load_eval_model(spec, conf, bank)
+            validate_threshold(model, args.meshes, val, conf, True)
+            result, _ = evaluate_model(model, datasets, conf, progress=True)
+            s = result.summary()
+            scores[name] = {
+                "threshold": model.validated["match_threshold"] if model.validated else None,
+                "summary": s,
+                "rot_err": [float(p["rot_err"]) for p in result.pairs],
+            }
+            acc = {k: round(v, 1) for k, v in s.items() if k.startswith("acc@")}
+            print(name, scores[name]["threshold"], acc, flush=True)
+    base = np.asarray(scores["base"]["rot_err"])
+    for name, sc in scores.items():
+        e = np.asarray(sc["rot_err"])
+        d = np.mean([(e < t).astype(float) - (base < t) for t in (5, 10, 20)], axis=0)
+        sc["mean_gain"] = {"points": 100 * float(d.mean()),
+                           "se": 100 * float(d.std(ddof=1) / np.sqrt(len(d)))}  # fmt: skip
+        print(f"{name}: mean gain {sc['mean_gain']['points']:+.1f} +- {sc['mean_gain']['se']:.1f}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"run": str(run), "tune_objects": split["tune"], "val_objects": split["val"],
+               "pairs_per_object": args.pairs_per_object, "scores": scores}  # fmt: skip
+    out.write_text(json.dumps(payload, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
