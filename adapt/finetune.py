@@ -31,11 +31,17 @@ from adapt.checkpoints import (
 from adapt.data import FrozenFeatures, MatchingPairs, collate, render_sets
 from adapt.device import resolve_device
 from adapt.evaluation.evaluate import EvalResult, evaluate_pairs, matcher_fn
-from adapt.evaluation.operating_point import choose_match_threshold
+from adapt.evaluation.operating_point import RULE, THRESHOLD_GRID, choose_match_threshold
 from adapt.evaluation.pose import PoseEstimator
 from adapt.models import MATCHERS, get_matcher
 from adapt.protocol import Protocol, make_protocol, scored_pairs_spec
-from adapt.recipe import VAL_SEED_OFFSET, config_with, recipe_checks, recipe_schema
+from adapt.recipe import (
+    VAL_SEED_OFFSET,
+    VAL_THRESHOLD,
+    config_with,
+    recipe_checks,
+    recipe_schema,
+)
 from adapt.training import Trainer, load_weights, read_card
 from adapt.training.checkpoint import write_card
 from synth.config import ConfigError, check_values, merge
@@ -140,14 +146,31 @@ def check_loadable(records: list[MeshRecord]) -> tuple[list[MeshRecord], dict[st
 
 # ----------------------------------------------------------------------------- rendering
 # ----------------------------------------------------------------------------- validation
-def pose_validation(pairs: MatchingPairs, estimator: PoseEstimator, device, progress: bool):
-    """``validate(model)`` for the trainer: pose accuracy on the validation pairs."""
+def pose_validation(
+    pairs: MatchingPairs,
+    estimator: PoseEstimator,
+    device,
+    progress: bool,
+    threshold: str = VAL_THRESHOLD,
+):
+    """``validate(model)`` for the trainer: pose accuracy on the validation pairs.
+
+    ``threshold``: ``"grid"`` scores each checkpoint at its own operating point (the threshold
+    :func:`choose_match_threshold` picks on these pairs, logged as ``threshold``), so the best
+    checkpoint is chosen by the same rule as its final threshold; ``"model"`` at the matcher's
+    ``filter_threshold``.
+    """
 
     def validate(model) -> dict[str, float]:
-        result: EvalResult = evaluate_pairs(
-            pairs, matcher_fn(model, device), estimator, progress=progress, desc="validate"
-        )
-        s = result.summary()
+        if threshold == "grid":
+            chosen = choose_match_threshold(model, pairs, device, estimator)
+            s = dict(chosen["summary"])
+            s["threshold"] = chosen["match_threshold"]
+        else:
+            result: EvalResult = evaluate_pairs(
+                pairs, matcher_fn(model, device), estimator, progress=progress, desc="validate"
+            )
+            s = result.summary()
         s["acc_mean"] = float(np.mean([s["acc@5"], s["acc@10"], s["acc@20"]]))
         return {k: float(v) for k, v in s.items()}
 
@@ -279,9 +302,16 @@ class FinetuneJob:
             conf["render"], list(conf["data"]["val_pairs"]), dict(conf["data"]["val_pairs"]),
             VAL_SEED_OFFSET,
         )  # fmt: skip
+        validated = None
+        if conf["eval"]["val_threshold"] == "grid":
+            validated = {
+                "rule": f"{RULE}, for every validated checkpoint",
+                "grid": [float(t) for t in THRESHOLD_GRID],
+                "val_objects": sorted(r.mesh_id for r in self.val_objs),
+            }
         return make_protocol(
             self.features.conf, self.name, self.model.conf, pose,
-            PoseEstimator(pose).backend_name, conf["labels"], val_set,
+            PoseEstimator(pose).backend_name, conf["labels"], val_set, validated,
         )  # fmt: skip
 
     def fit(self) -> dict[str, Any]:
@@ -290,7 +320,9 @@ class FinetuneJob:
         validate = None
         if self.val_pairs is not None and len(self.val_pairs):
             estimator = PoseEstimator(self.conf["eval"]["pose"])
-            validate = pose_validation(self.val_pairs, estimator, self.device, False)
+            validate = pose_validation(
+                self.val_pairs, estimator, self.device, False, self.conf["eval"]["val_threshold"]
+            )
         train_conf = dict(self.conf["train"])
         if not self.progress:
             train_conf["progress"] = False

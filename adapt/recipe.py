@@ -65,6 +65,9 @@ DATA_CHECKS = {
 }
 
 
+#: Default of ``eval.val_threshold`` (see :data:`EVAL_DEFAULTS`).
+VAL_THRESHOLD = "grid"
+
 EVAL_DEFAULTS: dict[str, Any] = {
     "test_ids": None,  # explicit held-out mesh ids (else: all objects not in the card)
     "baselines": ["easy", "hard"],  # subsets: easy (15-45 deg), hard (60-90 deg) or "LO,HI"
@@ -84,6 +87,12 @@ EVAL_DEFAULTS: dict[str, Any] = {
     # one by the fine-tunes' rule (adapt.evaluation.operating_point); e.g. a fine-tune card's
     # instances.val, so that both rows of a gain are validated alike. None: no such choice.
     "val_ids": None,
+    # How a fine-tune validates each checkpoint: "grid" at the checkpoint's own operating point
+    # (the threshold that adapt.evaluation.operating_point chooses on the validation pairs, as
+    # the card's final one is), "model" at the matcher's filter_threshold. A fine-tune moves its
+    # best threshold (OmniGlue on YCB: 0.2 -> 0.1), so "model" can rank checkpoints by how
+    # well they suit the base's threshold rather than by how well they match.
+    "val_threshold": VAL_THRESHOLD,
     "pose": PoseEstimator.default_conf,
 }
 
@@ -93,6 +102,7 @@ EVAL_CHECKS = {
     "seed_offset": Check("int", low=0),
     "mnn_ratio": Check("float", above=0, high=1, optional=True),
     "which": Check("str", choices=("best", "last")),
+    "val_threshold": Check("str", choices=("grid", "model")),
     "max_keypoints": Check("int", low=1, optional=True),
 }
 
@@ -143,7 +153,7 @@ def finetune_schema() -> dict[str, Any]:
         "labels": KeypointLabeler.default_conf,
         "matcher": {"__open__": True, "name": "lightglue"},
         "train": {**Trainer.default_conf, "best_metric": "acc_mean", "best_mode": "max"},
-        "eval": {"pose": PoseEstimator.default_conf},
+        "eval": {"pose": PoseEstimator.default_conf, "val_threshold": VAL_THRESHOLD},
     }
 
 
@@ -156,6 +166,7 @@ def finetune_checks() -> dict[str, Check]:
         "labels.pos_th": Check("float", above=0),
         "labels.neg_th": Check("float", above=0),
         **prefixed("train.", Trainer.conf_checks),
+        "eval.val_threshold": EVAL_CHECKS["val_threshold"],
     }
 
 
@@ -210,5 +221,8 @@ def config_with(recipe: str | None, overrides: Mapping[str, Any]) -> dict:
 def finetune_part(conf: dict[str, Any]) -> dict[str, Any]:
     """The sections of a full config that :class:`adapt.finetune.FinetuneJob` accepts."""
     out = {k: copy.deepcopy(conf[k]) for k in finetune_schema() if k in conf}
-    out["eval"] = {"pose": copy.deepcopy(conf["eval"]["pose"])}
+    out["eval"] = {
+        "pose": copy.deepcopy(conf["eval"]["pose"]),
+        "val_threshold": conf["eval"].get("val_threshold", VAL_THRESHOLD),
+    }
     return out

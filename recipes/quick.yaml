@@ -75,3 +75,10 @@ eval:
   # tables were measured at a fixed {lightglue: 0.02} (chosen on tuning objects: LightGlue's
   # own 0.1 lost 12-14 Easy points there); pass it to reproduce them.
   match_threshold: null
+  # Each validation during fine-tuning scores the checkpoint at its own operating point (the
+  # grid threshold that suits it on the validation pairs), not at the base's threshold. Measured
+  # on the 21 tuning objects of runs/sweep_ycb_v2 (336 pairs, bench/checkpoint_scores.py): the
+  # OmniGlue 30-instance fine-tune scored below its base at the base's 0.2 on validation and was
+  # dropped, while at their own thresholds its step-400/600 checkpoints gain +6.2 +- 1.4 /
+  # +7.9 +- 1.5 points (mean rot acc@5/10/20) over the base.
+  val_threshold: grid

@@ -66,7 +66,8 @@ def test_checkpoint_folder_and_card(finished):
     assert summary["steps"] == 4
     # the validation that chose `best` is scored under a recorded protocol
     protocol = card["protocol"]
-    assert protocol["operating_point"]["match_threshold"] == job.model.conf["filter_threshold"]
+    point = protocol["operating_point"]["match_threshold"]  # each checkpoint at its own
+    assert point["chosen_on_validation"] and point["val_objects"] == card["instances"]["val"]
     assert protocol["test_set"]["seed_offset"] == 1000
     assert protocol["pose"]["backend"].startswith("opencv")
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
@@ -244,3 +245,32 @@ def test_operating_point_is_chosen_on_validation_and_used_by_eval(finished):
     conf["eval"]["match_threshold"] = 0.3
     fixed = load_eval_model(str(ckpt), conf)
     assert fixed.matcher_conf["filter_threshold"] == 0.3 and fixed.validated is None
+
+
+def test_each_checkpoint_is_validated_at_its_own_operating_point(finished, meshes, tmp_path):
+    """eval.val_threshold=grid: a validation scores the checkpoint at the grid threshold that
+    suits it best (so the best checkpoint's row is its final operating point); model: at the
+    matcher's filter_threshold."""
+    tmp, job, _, _, _ = finished
+    card = json.loads((tmp / "ckpt" / "card.json").read_text())
+    op, best = card["operating_point"], card["best"]
+    rows = [json.loads(x) for x in (tmp / "ckpt" / "metrics.jsonl").read_text().splitlines()]
+    val = {r["step"]: r for r in rows if "val/acc_mean" in r}
+    assert set(val) == {0, 2, 4}
+    assert val[best["step"]]["val/threshold"] == op["match_threshold"]
+    assert val[best["step"]]["val/acc_mean"] == pytest.approx(max(op["acc_mean"].values()))
+
+    conf = tiny_conf(tmp)  # the same cache: nothing is rendered again
+    conf["eval"]["val_threshold"] = "model"
+    fixed = FinetuneJob(meshes, conf, tmp_path / "fixed", progress=False)
+    fixed.prepare()
+    fixed.fit()
+    rows = [json.loads(x) for x in (tmp_path / "fixed" / "metrics.jsonl").read_text().splitlines()]
+    start = next(r for r in rows if r["step"] == 0 and "val/acc_mean" in r)
+    assert "val/threshold" not in start
+    fixed_card = json.loads((tmp_path / "fixed" / "card.json").read_text())
+    grid = fixed_card["operating_point"]["acc_mean"]  # the start is kept or beaten: compare
+    th = str(float(fixed.model.conf["filter_threshold"]))
+    if fixed_card["best"]["step"] == 0 and th in grid:
+        assert start["val/acc_mean"] == pytest.approx(grid[th])
+    assert fixed_card["protocol"]["operating_point"]["match_threshold"] == float(th)

@@ -74,21 +74,23 @@ def choose_match_threshold(
         grid: thresholds to try.
 
     Returns:
-        ``{"match_threshold", "rule", "grid", "acc_mean": {threshold: value}, "pairs"}``
-        (accuracies in %); ``match_threshold`` is None when there are no pairs.
+        ``{"match_threshold", "rule", "grid", "acc_mean": {threshold: value}, "pairs",
+        "summary"}`` (accuracies in %; ``summary``: the evaluation summary at the chosen
+        threshold); ``match_threshold`` is None when there are no pairs.
     """
     if len(pairs) == 0:
         return {"match_threshold": None, "rule": RULE, "grid": list(grid), "acc_mean": {},
-                "pairs": 0}  # fmt: skip
+                "pairs": 0, "summary": {}}  # fmt: skip
     scored = _scored_matches(model, pairs, device)
     means: dict[float, float] = {}
+    summaries: dict[float, dict[str, float]] = {}
     for th in grid:
 
         def match(batch, th=th):
             m0, s0 = scored[int(batch["index"][0])]
             return np.where(s0 > th, m0, -1)
 
-        s = evaluate_pairs(pairs, match, estimator, progress=False).summary()
+        summaries[th] = s = evaluate_pairs(pairs, match, estimator, progress=False).summary()
         means[th] = float(np.mean([s[f"acc@{t}"] for t in THRESHOLDS]))
     best = max(grid, key=lambda t: (means[t], t))
     return {
@@ -97,4 +99,5 @@ def choose_match_threshold(
         "grid": [float(t) for t in grid],
         "acc_mean": {str(t): v for t, v in means.items()},
         "pairs": len(pairs),
+        "summary": summaries[best],
     }
