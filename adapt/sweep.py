@@ -80,6 +80,13 @@ RUN_IRRELEVANT = (
 )
 
 
+#: Keys added to the recipe after fine-tunes were run without them, with the value that gives
+#: the behaviour of those runs: at that value a key is left out of the identity, so the older
+#: runs keep their folders and are reused (``eval.val_threshold: model`` = validation at the
+#: matcher's threshold, as before the key existed).
+LEGACY_VALUES: dict[tuple[str, str], Any] = {("eval", "val_threshold"): "model"}
+
+
 class SweepError(RuntimeError):
     """Bad sweep input or an inconsistent sweep folder, detected before long work."""
 
@@ -226,6 +233,9 @@ def recipe_identity(ft_conf: dict[str, Any]) -> dict[str, Any]:
     for section, key in RUN_IRRELEVANT:
         if isinstance(out.get(section), dict):
             out[section].pop(key, None)
+    for (section, key), value in LEGACY_VALUES.items():
+        if isinstance(out.get(section), dict) and out[section].get(key) == value:
+            out[section].pop(key)
     return out
 
 

@@ -410,3 +410,16 @@ def test_one_fine_tune_folder_is_trained_by_one_process_at_a_time(tmp_path):
                 pass
     with training_lock(folder):  # released: a later sweep (or a rerun) takes it again
         pass
+
+
+def test_runs_from_before_a_recipe_key_keep_their_identity():
+    from adapt.sweep import finetune_conf, recipe_identity
+
+    conf = build_eval_config("quick", ["eval.val_threshold=model"])
+    split = split_objects([f"obj{i:02d}" for i in range(20)], conf)
+    ft = finetune_conf(conf, "lightglue", 3, split)
+    old = json.loads(json.dumps(ft))
+    del old["eval"]["val_threshold"]  # a card written before the key existed
+    assert recipe_identity(ft) == recipe_identity(old)
+    ft["eval"]["val_threshold"] = "grid"
+    assert recipe_identity(ft) != recipe_identity(old)
