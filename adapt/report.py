@@ -273,15 +273,20 @@ def _paper_relative(matcher: str, n: int, subset: str, th: int) -> float | None:
 
 
 def adaptation_contrast(
-    results: dict[str, Any], a: str = "omniglue", b: str = "superglue"
+    results: dict[str, Any],
+    a: str = "omniglue",
+    b: str = "superglue",
+    mean: list[dict[str, Any]] | None = None,
 ) -> list[dict[str, Any]]:
     """Which matcher adapts more readily: for every #instances that both ``a`` and ``b`` were
     fine-tuned with, per subset, both mean gains (:func:`mean_gains`) and their difference
     ``a - b`` with its paired SE (per pair: ``(a_ft - a_zs) - (b_ft - b_zs)`` of the mean
     success over the thresholds; the same test pairs for all four models), plus both relative
-    gains at 5 deg beside the paper's."""
+    gains at 5 deg beside the paper's. ``mean``: :func:`mean_gains` of ``results`` when the
+    caller has them already."""
     by_key = {m["key"]: m for m in results["models"]}
-    gains = {(g["matcher"], g["instances"], g["subset"]): g for g in mean_gains(results)}
+    mean = mean_gains(results) if mean is None else mean
+    gains = {(g["matcher"], g["instances"], g["subset"]): g for g in mean}
     za, zb = _zero_shot(results, a), _zero_shot(results, b)
     out = []
     if za is None or zb is None:
@@ -617,7 +622,7 @@ def _adaptation_lines(results: dict[str, Any]) -> list[str]:
             f"{_f(g['gain'], sign=True)} +- {_f(g['se'])} ({_f(g['se_objects'])}) | "
             f"{_pct(g['relative'])} | {'yes' if g['resolved'] else 'no'} | {below} |"
         )
-    contrast = adaptation_contrast(results)
+    contrast = adaptation_contrast(results, mean=mg)
     swept = {m["matcher"] for m in results["models"] if m["kind"] == "fine-tuned"}
     if not {"omniglue", "superglue"} <= swept:
         return lines + [""]

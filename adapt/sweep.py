@@ -304,12 +304,8 @@ def ensure_finetune(
     """Fine-tune into ``folder`` unless it already holds the finished run; returns its status."""
     from adapt.finetune import FinetuneJob
 
-    state = run_state(folder, ft_conf)
-    if state == "finished":
-        print(f"  reusing finished fine-tune {folder}")
-        return {"reused": True, "seconds": 0.0}
-    with training_lock(folder):
-        state = run_state(folder, ft_conf)  # another sweep may have finished it meanwhile
+    with training_lock(folder):  # checked under the lock: another sweep may have finished it
+        state = run_state(folder, ft_conf)
         if state == "finished":
             print(f"  reusing finished fine-tune {folder}")
             return {"reused": True, "seconds": 0.0}
@@ -588,7 +584,7 @@ def run_sweep(
     check_output_dir(conf["data"]["cache_dir"], "data.cache_dir")
     plan = plan_sweep(meshes, conf)
     conf, instances, matchers, baselines = plan.conf, plan.instances, plan.matchers, plan.baselines
-    split, by_id, ft_confs = plan.split, plan.by_id, plan.ft_confs
+    split, ft_confs = plan.split, plan.ft_confs
     out.mkdir(parents=True, exist_ok=True)
     test_objs = plan.test_objects
     datasets = render_test_sets(meshes, test_objs, conf, progress)
@@ -629,7 +625,7 @@ def run_sweep(
             spec = str(folder)
         model = load_eval_model(spec, conf, bank)
         if n == 0:
-            validate_threshold(model, meshes, [by_id[i] for i in split.val], conf, progress)
+            validate_threshold(model, meshes, plan.val_objects, conf, progress)
         rows, kept, estimator = _evaluate_cached(
             model, key, datasets, conf, test_key, viz_ids, out, progress
         )
