@@ -45,6 +45,14 @@ def checkpoint_folder(run: Path, weights: Path, into: Path) -> Path:
     return into
 
 
+def candidates(run: Path) -> dict[str, Path | None]:
+    """``{"base": None, "step N": weights}`` for every checkpoint a fine-tune kept on disk."""
+    out: dict[str, Path | None] = {"base": None}
+    for w in sorted((run / "checkpoints").glob("last-*.safetensors")):
+        out[f"step {int(w.name.split('-')[1])}"] = w
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--meshes", required=True)
@@ -65,12 +73,9 @@ def main() -> int:
     datasets = render_test_sets(args.meshes, tune, conf, True)
     bank = FeatureBank(features_cache_dir(conf), conf["eval"]["device"])
     card = json.loads((run / "card.json").read_text())
-    candidates = {"base": None}
-    for w in sorted((run / "checkpoints").glob("last-*.safetensors")):
-        candidates[f"step {int(w.name.split('-')[1])}"] = w
     scores = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name, weights in candidates.items():
+        for name, weights in candidates(run).items():
             spec = (
                 card["matcher"]["name"]
                 if weights is None

@@ -217,6 +217,7 @@ def test_operating_point_is_chosen_on_validation_and_used_by_eval(finished):
     grid score is what the model gets when run at that threshold the ordinary way, and `adapt
     eval` scores the checkpoint at it unless eval.match_threshold fixes another."""
     from adapt.evaluation.evaluate import THRESHOLDS, evaluate_pairs, matcher_fn
+    from adapt.evaluation.operating_point import grid_results
     from adapt.evaluation.pose import PoseEstimator
     from adapt.evaluation.run import load_eval_model, model_protocol
 
@@ -229,13 +230,18 @@ def test_operating_point_is_chosen_on_validation_and_used_by_eval(finished):
     best = max(op["grid"], key=lambda t: (op["acc_mean"][str(t)], t))
     assert op["match_threshold"] == best
     estimator = PoseEstimator(job.conf["eval"]["pose"])
+    per_threshold = grid_results(job.model, job.val_pairs, job.device, estimator)
     for th in (op["grid"][0], op["grid"][-1]):
         job.model.set_filter_threshold(th)
-        s = evaluate_pairs(job.val_pairs, matcher_fn(job.model, job.device), estimator,
-                           progress=False).summary()  # fmt: skip
+        ordinary = evaluate_pairs(job.val_pairs, matcher_fn(job.model, job.device), estimator,
+                                  progress=False)  # fmt: skip
+        s = ordinary.summary()
         assert np.mean([s[f"acc@{t}"] for t in THRESHOLDS]) == pytest.approx(
             op["acc_mean"][str(th)]
         )
+        assert [r["n_matches"] for r in per_threshold[th].pairs] == [
+            r["n_matches"] for r in ordinary.pairs
+        ]
     conf = tiny_conf(tmp)
     conf["eval"]["match_threshold"] = None
     model = load_eval_model(str(ckpt), conf)

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from adapt.evaluation.evaluate import THRESHOLDS, evaluate_pairs
+from adapt.evaluation.evaluate import THRESHOLDS, EvalResult, evaluate_pairs
 from adapt.evaluation.pose import PoseEstimator
 
 #: Match-score thresholds tried (probabilities of the mutual match).
@@ -57,6 +57,37 @@ def _scored_matches(model: torch.nn.Module, pairs: Any, device: torch.device) ->
     return out
 
 
+def grid_results(
+    model: torch.nn.Module,
+    pairs: Any,
+    device: torch.device,
+    estimator: PoseEstimator,
+    grid: tuple[float, ...] = THRESHOLD_GRID,
+) -> dict[float, EvalResult]:
+    """The evaluation of ``pairs`` at every threshold of ``grid``, from one forward pass per pair.
+
+    Args:
+        model: a learned matcher with ``set_filter_threshold`` and ``matching_scores0`` output.
+        pairs: :class:`adapt.data.MatchingPairs`, in their render order.
+        device: where the model runs.
+        estimator: the pose estimator of the evaluation.
+        grid: thresholds to try.
+
+    Returns:
+        ``{threshold: EvalResult}`` with one per-pair row per pair, in the order of ``pairs``.
+    """
+    scored = _scored_matches(model, pairs, device)
+    results: dict[float, EvalResult] = {}
+    for th in grid:
+
+        def match(batch, th=th):
+            m0, s0 = scored[int(batch["index"][0])]
+            return np.where(s0 > th, m0, -1)
+
+        results[th] = evaluate_pairs(pairs, match, estimator, progress=False)
+    return results
+
+
 def choose_match_threshold(
     model: torch.nn.Module,
     pairs: Any,
@@ -81,17 +112,10 @@ def choose_match_threshold(
     if len(pairs) == 0:
         return {"match_threshold": None, "rule": RULE, "grid": list(grid), "acc_mean": {},
                 "pairs": 0, "summary": {}}  # fmt: skip
-    scored = _scored_matches(model, pairs, device)
-    means: dict[float, float] = {}
-    summaries: dict[float, dict[str, float]] = {}
-    for th in grid:
-
-        def match(batch, th=th):
-            m0, s0 = scored[int(batch["index"][0])]
-            return np.where(s0 > th, m0, -1)
-
-        summaries[th] = s = evaluate_pairs(pairs, match, estimator, progress=False).summary()
-        means[th] = float(np.mean([s[f"acc@{t}"] for t in THRESHOLDS]))
+    summaries = {
+        th: r.summary() for th, r in grid_results(model, pairs, device, estimator, grid).items()
+    }
+    means = {th: float(np.mean([s[f"acc@{t}"] for t in THRESHOLDS])) for th, s in summaries.items()}
     best = max(grid, key=lambda t: (means[t], t))
     return {
         "match_threshold": float(best),
