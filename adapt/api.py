@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from adapt.finetune import finetune
+from adapt.finetuning import finetune
 
 __all__ = ["Image", "Matcher", "as_rgb", "evaluate", "finetune", "load"]
 

@@ -111,7 +111,7 @@ def _cmd_demo_meshes(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------------------- finetune
 def _cmd_finetune(args: argparse.Namespace) -> int:
-    from adapt.finetune import for_matcher, run_finetune
+    from adapt.finetuning import for_matcher, run_finetune
     from adapt.recipe import build_config
 
     conf = build_config(args.recipe, args.overrides)
@@ -693,7 +693,7 @@ def _input_errors() -> tuple[type[BaseException], ...]:
     from adapt.compare import CompareError
     from adapt.evaluation.run import EvalError
     from adapt.export import ExportError
-    from adapt.finetune import FinetuneError
+    from adapt.finetuning import FinetuneError
     from adapt.homography import ImageSourceError
     from adapt.megadepth import MegaDepthError
     from adapt.pretrain import PretrainError

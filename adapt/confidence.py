@@ -95,7 +95,7 @@ def train_confidence(
 
     from adapt.checkpoints import build_matcher, checkpoint_card, checkpoint_weights
     from adapt.data import collate
-    from adapt.finetune import FinetuneJob
+    from adapt.finetuning import FinetuneJob
     from adapt.training.checkpoint import load_weights, save_weights, write_card
     from adapt.weights import sha256_file
     from synth.config import merge

@@ -219,7 +219,7 @@ def config_with(recipe: str | None, overrides: Mapping[str, Any]) -> dict:
 
 
 def finetune_part(conf: dict[str, Any]) -> dict[str, Any]:
-    """The sections of a full config that :class:`adapt.finetune.FinetuneJob` accepts."""
+    """The sections of a full config that :class:`adapt.finetuning.FinetuneJob` accepts."""
     out = {k: copy.deepcopy(conf[k]) for k in finetune_schema() if k in conf}
     out["eval"] = {
         "pose": copy.deepcopy(conf["eval"]["pose"]),

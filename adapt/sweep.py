@@ -240,13 +240,13 @@ def recipe_identity(ft_conf: dict[str, Any]) -> dict[str, Any]:
 
 
 def finetune_conf(conf: dict[str, Any], matcher: str, n: int, split: Split) -> dict[str, Any]:
-    """The :class:`adapt.finetune.FinetuneJob` config of one fine-tune of the sweep.
+    """The :class:`adapt.finetuning.FinetuneJob` config of one fine-tune of the sweep.
 
     A matcher other than the recipe's takes its architecture and frozen features from its base
     checkpoint's card (checkpoints/base/<matcher>), so that its base weights load.
     """
     from adapt.checkpoints import checkpoint_card, default_base
-    from adapt.finetune import for_matcher
+    from adapt.finetuning import for_matcher
 
     ft = finetune_part(conf)
     if matcher != conf["matcher"].get("name"):
@@ -302,7 +302,7 @@ def ensure_finetune(
     meshes: Path, ft_conf: dict[str, Any], folder: Path, progress: bool
 ) -> dict[str, Any]:
     """Fine-tune into ``folder`` unless it already holds the finished run; returns its status."""
-    from adapt.finetune import FinetuneJob
+    from adapt.finetuning import FinetuneJob
 
     with training_lock(folder):  # checked under the lock: another sweep may have finished it
         state = run_state(folder, ft_conf)
@@ -549,7 +549,7 @@ def prepare_sweep(
     ``sweep.matchers`` may run side by side on the same ``--out``; a last run with all matchers
     then writes the joint report from their cached fine-tunes and evaluations.
     """
-    from adapt.finetune import FinetuneJob
+    from adapt.finetuning import FinetuneJob
 
     meshes, out = Path(meshes), Path(out)
     check_output_dir(out, "--out")

@@ -25,7 +25,7 @@ from adapt.device import resolve_device
 from adapt.evaluation.evaluate import evaluate_pairs, matcher_fn
 from adapt.evaluation.metrics import paired_difference, resolvable_difference
 from adapt.evaluation.pose import PoseEstimator
-from adapt.finetune import FinetuneJob
+from adapt.finetuning import FinetuneJob
 from adapt.models import get_matcher
 from adapt.recipe import build_config
 from adapt.training.checkpoint import load_weights

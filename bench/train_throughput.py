@@ -23,7 +23,7 @@ from pathlib import Path
 
 from adapt.cli import configure_cpu_runtime
 from adapt.data import MatchingPairs, render_sets
-from adapt.finetune import FinetuneJob
+from adapt.finetuning import FinetuneJob
 from adapt.recipe import build_config
 from synth.gt import KeypointLabeler
 

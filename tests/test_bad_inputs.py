@@ -51,7 +51,7 @@ def test_truncated_texture_skips_that_object_and_renders_the_rest(two_meshes, tm
 
 
 def test_truncated_texture_is_skipped_by_finetune_and_eval_checks(two_meshes):
-    from adapt.finetune import check_loadable
+    from adapt.finetuning import check_loadable
     from synth.meshes import scan_meshes
 
     truncate(two_meshes / "box" / "box_000" / "texture.png", 3000)

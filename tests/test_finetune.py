@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from adapt.cli import main
-from adapt.finetune import FinetuneJob
+from adapt.finetuning import FinetuneJob
 from synth.dataset import PairDataset, read_image
 
 TINY = [

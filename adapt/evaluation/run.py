@@ -214,7 +214,7 @@ class EvalModel:
 
 def features_cache_dir(conf: dict[str, Any]) -> str:
     """Where frozen features are cached: ``features.cache_dir``, else ``data.cache_dir``/features
-    (the rule of :class:`adapt.finetune.FinetuneJob`)."""
+    (the rule of :class:`adapt.finetuning.FinetuneJob`)."""
     return conf["features"].get("cache_dir") or str(Path(conf["data"]["cache_dir"]) / "features")
 
 
@@ -428,7 +428,7 @@ def validate_threshold(
 # ----------------------------------------------------------------------------- objects
 def scan_loadable(meshes: str | Path, conf: dict[str, Any]) -> list[Any]:
     """Loadable objects under ``meshes`` sorted by id (unloadable ones are logged, skipped)."""
-    from adapt.finetune import check_loadable
+    from adapt.finetuning import check_loadable
     from synth.meshes import scan_meshes
 
     meshes = Path(meshes)

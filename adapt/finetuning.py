@@ -12,9 +12,7 @@
 from __future__ import annotations
 
 import logging
-import sys
 import time
-import types
 from pathlib import Path
 from typing import Any
 
@@ -380,8 +378,8 @@ def finetune(
     progress: bool = True,
     **overrides: Any,
 ) -> dict[str, Any]:
-    """``adapt finetune`` from Python (``adapt.finetune``); returns the training summary
-    (``out``, ``best``, ...).
+    """``adapt finetune`` from Python (re-exported as ``adapt.finetune``); returns the training
+    summary (``out``, ``best``, ...).
 
     Args:
         meshes: folder of target-domain meshes; out: checkpoint folder to write.
@@ -394,14 +392,3 @@ def finetune(
     if matcher is not None:
         conf = for_matcher(conf, matcher)
     return run_finetune(meshes, conf, out, base=base, resume=resume, progress=progress)
-
-
-class _CallableModule(types.ModuleType):
-    """``adapt.finetune`` names this module and the API function :func:`finetune` (importing a
-    submodule rebinds the package's attribute to it), so the module calls the function."""
-
-    def __call__(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
-        return finetune(*args, **kwargs)
-
-
-sys.modules[__name__].__class__ = _CallableModule
