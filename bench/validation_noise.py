@@ -1,21 +1,24 @@
 """How much does the validation set's size decide which checkpoint a fine-tune keeps?
 
-Measured on a sweep's *tuning* objects (never its test objects). For each fine-tune folder
-given, every candidate (the base and each saved checkpoint) is matched once on
-``--val-pairs`` validation pairs per validation object and subset and on the tuning objects'
-test-style pairs; every threshold of the grid is scored from that one pass
-(:func:`adapt.evaluation.operating_point.grid_results`). The fine-tunes' selection rule (the
-(checkpoint, threshold) with the highest mean rot acc@5/10/20; an earlier checkpoint wins a tie,
-as in the trainer, and a higher threshold wins a tie, as in the operating-point rule) is then
-replayed on random subsets of k validation pairs per object and subset, for each k of
-``--sizes``; what each replay keeps is scored on the tuning objects. The output gives, per k,
-the mean and spread of the kept model's tuning score, its regret against the best candidate on
-the tuning objects, and how often each candidate is kept: so whether more validation pairs would
-pick better checkpoints, before a recipe change pays for them in every fine-tune.
+Measured on a sweep's validation and *tuning* objects (never its test objects). For each
+fine-tune folder given, every candidate (the base and each saved checkpoint) is matched once on
+``--pairs`` test-style pairs per object and subset of those objects (the validation objects'
+own validation renders, the tuning objects' test-seed renders), and every threshold of the grid
+is scored from that one pass (:func:`adapt.evaluation.operating_point.grid_results`). The
+fine-tunes' selection rule (the (checkpoint, threshold) with the highest mean rot acc@5/10/20;
+an earlier checkpoint wins a tie, as in the trainer, and a higher threshold wins a tie, as in the
+operating-point rule) is then replayed on random validation sets of V objects with k pairs per
+object and subset (``--configs VxK,...``), and what it keeps is scored on the objects *not*
+drawn. Per configuration the output gives the kept model's held-out score, its gain over the
+base (validated by the same rule on the same draw), its regret against the best candidate on the
+held-out objects, and how often each candidate is kept: whether a larger validation set (more
+objects or more pairs) would keep better checkpoints, before a recipe change pays for it in
+every fine-tune. The trainer also chose among checkpoints it did not keep on disk (only the last
+``train.keep_last`` are saved), so the replay's choice is among fewer candidates.
 
     .venv/bin/python bench/validation_noise.py --meshes ../shared/meshes/ycb \\
         --split runs/sweep_ycb_v3/results.json \\
-        --run runs/sweep_ycb_v3/runs/superglue-n30-XXXX --val-pairs 24 \\
+        --run runs/sweep_ycb_v3/runs/superglue-n30-XXXX \\
         --out runs/validation_noise/superglue-n30.json
 """
 
@@ -54,72 +57,101 @@ def hits(rows: list[dict[str, Any]]) -> np.ndarray:
     return np.mean([rot < t for t in THRESHOLDS], axis=0)
 
 
+def best_threshold(row: np.ndarray) -> int:
+    """The index of the best score in ``row`` (thresholds in grid order; ties to the higher)."""
+    return len(row) - 1 - int(np.argmax(row[::-1]))
+
+
 def pick(scores: np.ndarray) -> tuple[int, int]:
-    """The rule's choice in ``scores[candidate, threshold]`` (thresholds in grid order):
-    per candidate its best threshold (ties to the higher), then the first candidate at the
-    maximum (the trainer keeps a new best only when it is strictly better)."""
-    best_th = [len(row) - 1 - int(np.argmax(row[::-1])) for row in scores]
+    """The rule's choice in ``scores[candidate, threshold]``: per candidate its best threshold,
+    then the first candidate at the maximum (the trainer keeps a new best only when it is
+    strictly better)."""
+    best_th = [best_threshold(row) for row in scores]
     vals = np.array([scores[c, t] for c, t in enumerate(best_th)])
     c = int(np.argmax(vals))
     return c, best_th[c]
 
 
 def replay(
-    val: np.ndarray, groups: np.ndarray, tune: np.ndarray, sizes: list[int], draws: int, seed: int
+    pair_hits: np.ndarray,
+    groups: np.ndarray,
+    objects: np.ndarray,
+    configs: list[tuple[int, int]],
+    draws: int,
+    seed: int,
 ) -> dict[str, Any]:
-    """Replay the selection on random validation subsets.
+    """Replay the selection on random validation sets and score it on the other objects.
 
     Args:
-        val: ``C x G x P`` per-pair hits on the validation pairs (candidates, grid, pairs).
-        groups: ``P`` the (object, subset) group of each validation pair.
-        tune: ``C x G`` tuning-object scores (%).
-        sizes: validation pairs per group to draw (without replacement).
+        pair_hits: ``C x G x P`` per-pair hits (candidates, grid thresholds, pairs), 0..1.
+        groups: ``P`` the (object, subset) group of each pair.
+        objects: ``P`` the object of each pair.
+        configs: ``(V, k)``: V validation objects, k pairs per object and subset (at most all).
+        draws: random validation sets per configuration.
+
+    Returns:
+        ``{"VxK": {"val_pairs", "draws", "kept_score", "kept_sd", "gain_over_base",
+        "gain_sd", "regret", "kept": {candidate: share}}}``; scores in % on held-out objects.
     """
     rng = np.random.default_rng(seed)
-    members = [np.flatnonzero(groups == g) for g in np.unique(groups)]
-    oracle = float(tune.max())
-    out: dict[str, Any] = {"oracle": oracle, "by_size": {}}
-    for k in sizes:
-        picks = []
-        for _ in range(draws if k < min(len(m) for m in members) else 1):
-            idx = np.concatenate(
-                [rng.choice(m, size=min(k, len(m)), replace=False) for m in members]
-            )
-            picks.append(pick(val[:, :, idx].mean(axis=2)))
-        got = np.array([tune[c, t] for c, t in picks])
-        kept = defaultdict(int)
-        for c, _ in picks:
+    ids = np.unique(objects)
+    by_group = {g: np.flatnonzero(groups == g) for g in np.unique(groups)}
+    groups_of = {o: sorted({int(g) for g in groups[objects == o]}) for o in ids}
+    out: dict[str, Any] = {}
+    for n_obj, k in configs:
+        if not 0 < n_obj < len(ids):
+            raise ValueError(f"{n_obj} validation objects: need 1..{len(ids) - 1}")
+        got, gain, regret, n_val = [], [], [], []
+        kept: dict[int, int] = defaultdict(int)
+        for _ in range(draws):
+            chosen = rng.choice(ids, size=n_obj, replace=False)
+            sel = [
+                rng.choice(by_group[g], size=min(k, len(by_group[g])), replace=False)
+                for o in chosen
+                for g in groups_of[o]
+            ]
+            idx = np.concatenate(sel)
+            val = pair_hits[:, :, idx].mean(axis=2)
+            c, t = pick(val)
+            held = pair_hits[:, :, ~np.isin(objects, chosen)].mean(axis=2) * 100
+            got.append(held[c, t])
+            gain.append(held[c, t] - held[0, best_threshold(val[0])])
+            regret.append(held.max() - held[c, t])
+            n_val.append(len(idx))
             kept[c] += 1
-        out["by_size"][str(k)] = {
-            "val_pairs": int(sum(min(k, len(m)) for m in members)),
-            "draws": len(picks),
-            "tune_mean": float(got.mean()),
-            "tune_sd": float(got.std()),
-            "regret_mean": float(oracle - got.mean()),
-            "kept": {int(c): n / len(picks) for c, n in sorted(kept.items())},
+        out[f"{n_obj}x{k}"] = {
+            "val_objects": n_obj,
+            "pairs_per_subset": k,
+            "val_pairs": int(np.mean(n_val)),
+            "draws": draws,
+            "kept_score": float(np.mean(got)),
+            "kept_sd": float(np.std(got)),
+            "gain_over_base": float(np.mean(gain)),
+            "gain_sd": float(np.std(gain)),
+            "regret": float(np.mean(regret)),
+            "kept": {int(c): n / draws for c, n in sorted(kept.items())},
         }
     return out
 
 
 def score_run(args: argparse.Namespace, run: Path, split: dict[str, Any]) -> dict[str, Any]:
-    conf = build_eval_config(args.recipe, [f"eval.pairs_per_object={args.tune_pairs}"])
+    conf = build_eval_config(args.recipe, [f"eval.pairs_per_object={args.pairs}"])
     conf["eval"]["max_keypoints"] = conf["features"]["extractor"]["max_keypoints"]
     by_id = {r.mesh_id: r for r in scan_loadable(args.meshes, conf)}
-    tune_objs = [by_id[i] for i in split["tune"]]
-    val_objs = [by_id[i] for i in split["val"]]
     bank = FeatureBank(features_cache_dir(conf), conf["eval"]["device"])
     device = resolve_device(conf["eval"]["device"])
     estimator = PoseEstimator(conf["eval"]["pose"])
     labeler = KeypointLabeler(conf["labels"])
-    per_subset = {"easy": args.val_pairs, "hard": args.val_pairs}
     val_sets = render_sets(
-        Path(args.meshes), val_objs, conf["render"], per_subset,
-        Path(conf["data"]["cache_dir"]), True, seed_offset=VAL_SEED_OFFSET,
+        Path(args.meshes), [by_id[i] for i in split["val"]], conf["render"],
+        {"easy": args.pairs, "hard": args.pairs}, Path(conf["data"]["cache_dir"]), True,
+        seed_offset=VAL_SEED_OFFSET,
     )  # fmt: skip
-    tune_sets = render_test_sets(args.meshes, tune_objs, conf, True)
+    tune_sets = render_test_sets(args.meshes, [by_id[i] for i in split["tune"]], conf, True)
+    sets = [*val_sets, *tune_sets]
     card = json.loads((run / "card.json").read_text())
     cands = candidates(run)
-    val_hits, tune_scores, groups = [], [], None
+    per_candidate, rows0 = [], None
     with tempfile.TemporaryDirectory() as tmp:
         for name, weights in cands.items():
             spec = (
@@ -128,53 +160,56 @@ def score_run(args: argparse.Namespace, run: Path, split: dict[str, Any]) -> dic
                 else str(checkpoint_folder(run, weights, Path(tmp) / name.replace(" ", "_")))
             )
             model = load_eval_model(spec, conf, bank)
-            rows = {}
-            for role, sets in (("val", val_sets), ("tune", tune_sets)):
-                pairs = MatchingPairs(list(sets), model.features, labeler)
-                pairs.precompute(True, desc=f"features ({role}, {name})")
-                rows[role] = grid_results(model.module, pairs, device, estimator)
-            val_hits.append([hits(rows["val"][th].pairs) for th in THRESHOLD_GRID])
-            tune_scores.append([100 * hits(rows["tune"][th].pairs).mean() for th in THRESHOLD_GRID])
-            if groups is None:
-                keys = [
-                    f"{r['subset']}:{r['pair_id'].split('/')[0]}"
-                    for r in rows["val"][THRESHOLD_GRID[0]].pairs
-                ]
-                groups = np.unique(keys, return_inverse=True)[1]
-            print(name, "tune", np.round(tune_scores[-1], 1), flush=True)
-    val, tune = np.array(val_hits), np.array(tune_scores)
-    sizes = sorted({min(k, args.val_pairs) for k in args.sizes})
-    result = replay(val, groups, tune, sizes, args.draws, args.seed)
-    result.update(
-        run=str(run),
-        candidates=list(cands),
-        grid=list(THRESHOLD_GRID),
-        val_objects=split["val"],
-        tune_objects=split["tune"],
-        val_pairs_per_subset=args.val_pairs,
-        tune_pairs_per_subset=args.tune_pairs,
-        val_scores=(100 * val.mean(axis=2)).round(2).tolist(),
-        tune_scores=tune.round(2).tolist(),
-    )
+            pairs = MatchingPairs(list(sets), model.features, labeler)
+            pairs.precompute(True, desc=f"features ({name})")
+            results = grid_results(model.module, pairs, device, estimator)
+            per_candidate.append([hits(results[th].pairs) for th in THRESHOLD_GRID])
+            rows0 = rows0 or results[THRESHOLD_GRID[0]].pairs
+            means = [round(100 * float(h.mean()), 1) for h in per_candidate[-1]]
+            print(f"{name}: mean rot acc by threshold {means}", flush=True)
+    objs = [r["pair_id"].split("/")[0] for r in rows0]
+    groups = np.unique([f"{r['subset']}:{o}" for r, o in zip(rows0, objs)], return_inverse=True)[1]
+    objects = np.unique(objs, return_inverse=True)[1]
+    pair_hits = np.array(per_candidate)
+    result = {
+        "run": str(run),
+        "candidates": list(cands),
+        "grid": list(THRESHOLD_GRID),
+        "objects": sorted(set(objs)),
+        "pairs_per_subset": args.pairs,
+        "n_pairs": len(rows0),
+        "scores_all_objects": (100 * pair_hits.mean(axis=2)).round(2).tolist(),
+        "configs": replay(pair_hits, groups, objects, args.configs, args.draws, args.seed),
+    }
     return result
 
 
 def format_result(res: dict[str, Any]) -> str:
     names = res["candidates"]
     lines = [
-        f"{res['run']}: oracle on tuning objects {res['oracle']:.1f} "
-        f"(candidates {', '.join(names)})",
-        "| val pairs per object & subset | val pairs | kept model's tuning score (mean +- sd) "
-        "| regret | kept |",
-        "|---:|---:|---|---:|---|",
+        f"{res['run']} ({len(res['objects'])} objects, {res['n_pairs']} pairs; "
+        f"candidates {', '.join(names)})",
+        "| validation set | pairs | kept model, held-out mean rot acc (mean +- sd) "
+        "| gain over base (mean +- sd) | regret | kept |",
+        "|---|---:|---|---|---:|---|",
     ]
-    for k, r in res["by_size"].items():
+    for r in res["configs"].values():
         kept = ", ".join(f"{names[int(c)]} {100 * p:.0f} %" for c, p in r["kept"].items())
         lines.append(
-            f"| {k} | {r['val_pairs']} | {r['tune_mean']:.1f} +- {r['tune_sd']:.1f} "
-            f"| {r['regret_mean']:.1f} | {kept} |"
+            f"| {r['val_objects']} objects x {r['pairs_per_subset']} + {r['pairs_per_subset']} "
+            f"| {r['val_pairs']} | {r['kept_score']:.1f} +- {r['kept_sd']:.1f} "
+            f"| {r['gain_over_base']:+.1f} +- {r['gain_sd']:.1f} | {r['regret']:.1f} | {kept} |"
         )
     return "\n".join(lines)
+
+
+def parse_configs(text: str) -> list[tuple[int, int]]:
+    """``"4x8,8x4"`` -> ``[(4, 8), (8, 4)]`` (validation objects x pairs per object and subset)."""
+    out = []
+    for item in text.split(","):
+        v, _, k = item.partition("x")
+        out.append((int(v), int(k)))
+    return out
 
 
 def main() -> int:
@@ -182,10 +217,9 @@ def main() -> int:
     ap.add_argument("--meshes", required=True)
     ap.add_argument("--split", required=True, help="a sweep's results.json (its 'split')")
     ap.add_argument("--run", required=True, action="append", help="fine-tune folder(s)")
-    ap.add_argument("--val-pairs", type=int, default=24, help="per validation object and subset")
-    ap.add_argument("--tune-pairs", type=int, default=8, help="per tuning object and subset")
+    ap.add_argument("--pairs", type=int, default=8, help="rendered per object and subset")
     ap.add_argument(
-        "--sizes", type=lambda s: [int(x) for x in s.split(",")], default=[4, 8, 16, 24]
+        "--configs", type=parse_configs, default=parse_configs("2x8,4x4,4x8,8x4,8x8,12x8")
     )
     ap.add_argument("--draws", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=0)
