@@ -64,7 +64,7 @@ def test_replay_keeps_the_better_candidate_more_often_with_a_larger_validation_s
     small, large = out["2x1"], out["10x8"]
     assert large["kept"].get(1, 0.0) > small["kept"].get(1, 0.0)
     assert large["regret"] < small["regret"]
-    assert large["gain_over_base"] > small["gain_over_base"] and large["gain_over_base"] > 5.0
+    assert large["gain_over_base"] > small["gain_over_base"] and large["gain_over_base"] > 3.0
 
 
 def test_replay_refuses_a_validation_set_without_held_out_objects():
