@@ -13,8 +13,8 @@ drawn. Per configuration the output gives the kept model's held-out score, its g
 base (validated by the same rule on the same draw), its regret against the best candidate on the
 held-out objects, and how often each candidate is kept: whether a larger validation set (more
 objects or more pairs) would keep better checkpoints, before a recipe change pays for it in
-every fine-tune. The trainer also chose among checkpoints it did not keep on disk (only the last
-``train.keep_last`` are saved), so the replay's choice is among fewer candidates.
+every fine-tune. The trainer also chose among checkpoints it did not keep on disk (it keeps the
+last two and the best), so the replay's choice is among fewer candidates.
 
     .venv/bin/python bench/validation_noise.py --meshes ../shared/meshes/ycb \\
         --split runs/sweep_ycb_v3/results.json \\
