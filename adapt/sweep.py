@@ -236,6 +236,12 @@ def recipe_identity(ft_conf: dict[str, Any]) -> dict[str, Any]:
     for (section, key), value in LEGACY_VALUES.items():
         if isinstance(out.get(section), dict) and out[section].get(key) == value:
             out[section].pop(key)
+    data = out.get("data")
+    if isinstance(data, dict) and data.get("train_ids") is not None:
+        # with explicit training objects the exclusion list only guards them; it lists the
+        # tuning objects, which depend on the largest count of the invocation (a sweep of
+        # sweep.instances=[0,10] has more), so it must not make one fine-tune two
+        data.pop("exclude_ids", None)
     return out
 
 
@@ -489,8 +495,21 @@ class SweepPlan:
         return [self.by_id[i] for i in self.split.val]
 
     def run_folder(self, out: Path, matcher: str, n: int) -> Path:
+        """``out/runs/<model key>-<recipe hash>``, or a folder of that model whose card holds
+        the same recipe identity under an older hash (runs named before
+        :func:`recipe_identity` dropped a key keep being reused)."""
         ft = self.ft_confs[(matcher, n)]
-        return out / "runs" / f"{model_key(matcher, n)}-{stable_hash(recipe_identity(ft), 8)}"
+        key, ident = model_key(matcher, n), recipe_identity(ft)
+        folder = out / "runs" / f"{key}-{stable_hash(ident, 8)}"
+        if folder.exists():
+            return folder
+        for other in sorted((out / "runs").glob(f"{key}-*")):
+            card = other / "card.json"
+            if card.is_file():
+                recipe = json.loads(card.read_text()).get("recipe", {})
+                if recipe_identity(recipe) == ident:
+                    return other
+        return folder
 
 
 def plan_sweep(meshes: Path, conf: dict[str, Any]) -> SweepPlan:

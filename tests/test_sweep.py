@@ -423,3 +423,31 @@ def test_runs_from_before_a_recipe_key_keep_their_identity():
     assert recipe_identity(ft) == recipe_identity(old)
     ft["eval"]["val_threshold"] = "grid"
     assert recipe_identity(ft) != recipe_identity(old)
+
+
+def test_the_exclusion_guard_does_not_split_one_fine_tune_in_two(tmp_path):
+    """A sweep of sweep.instances=[0,10] leaves more tuning objects than one up to 30, so the
+    fine-tune's exclude_ids differ; with the same training objects it is the same fine-tune,
+    and a folder named under the old (guard-dependent) hash is found by its card."""
+    from adapt.sweep import finetune_conf, recipe_identity
+
+    conf = build_eval_config("quick", ["sweep.test_fraction=0.25", "data.val_instances=2"])
+    ids = [f"obj{i:02d}" for i in range(20)]
+    small, large = split_objects(ids, conf, max_instances=3), split_objects(ids, conf, 10)
+    a, b = finetune_conf(conf, "lightglue", 3, small), finetune_conf(conf, "lightglue", 3, large)
+    assert a["data"]["exclude_ids"] != b["data"]["exclude_ids"]
+    assert recipe_identity(a) == recipe_identity(b)
+    b["data"]["train_ids"] = b["data"]["train_ids"][::-1]
+    assert recipe_identity(a) != recipe_identity(b)
+
+    from adapt.sweep import SweepPlan
+
+    plan = SweepPlan(conf, [0, 3], ["lightglue"], [], small, {}, {("lightglue", 3): a})
+    legacy = tmp_path / "runs" / "lightglue-n3-0123abcd"
+    legacy.mkdir(parents=True)
+    (legacy / "card.json").write_text(dump_json({"recipe": a}))
+    assert plan.run_folder(tmp_path, "lightglue", 3) == legacy
+    other = json.loads(dump_json(a))
+    other["train"]["steps"] = 1
+    (legacy / "card.json").write_text(dump_json({"recipe": other}))
+    assert plan.run_folder(tmp_path, "lightglue", 3) != legacy
