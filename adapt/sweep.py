@@ -346,9 +346,7 @@ def training_lock(folder: Path) -> Iterator[None]:
             holder = f.read().strip() or "another process"
             raise SweepError(
                 f"{folder} is being trained by {holder}; run sweeps with disjoint "
-                "sweep.matchers side by side (same sweep.instances: a smaller largest count "
-                "records other tuning objects, so the full sweep would not reuse its fine-tunes), "
-                "or wait for it to finish"
+                "sweep.matchers or sweep.instances side by side, or wait for it to finish"
             ) from e
         f.seek(0)
         f.truncate()
