@@ -282,6 +282,11 @@ def finetune_conf(conf: dict[str, Any], matcher: str, n: int, split: Split) -> d
     return merge(recipe_schema(), ft)
 
 
+def card_identity(card: dict[str, Any]) -> dict[str, Any]:
+    """:func:`recipe_identity` of the recipe a fine-tune's card records."""
+    return recipe_identity(card.get("recipe", {}))
+
+
 def run_state(folder: Path, ft_conf: dict[str, Any]) -> str:
     """``finished``, ``partial`` (resumable) or ``empty`` for a fine-tune folder.
 
@@ -293,7 +298,7 @@ def run_state(folder: Path, ft_conf: dict[str, Any]) -> str:
         return "empty"
     if card_path.is_file():
         card = json.loads(card_path.read_text())
-        if recipe_identity(card.get("recipe", {})) != recipe_identity(ft_conf):
+        if card_identity(card) != recipe_identity(ft_conf):
             raise SweepError(
                 f"{folder} holds a fine-tune of another recipe; delete that folder or choose "
                 "another --out"
@@ -503,10 +508,8 @@ class SweepPlan:
             return folder
         for other in sorted((out / "runs").glob(f"{key}-*")):
             card = other / "card.json"
-            if card.is_file():
-                recipe = json.loads(card.read_text()).get("recipe", {})
-                if recipe_identity(recipe) == ident:
-                    return other
+            if card.is_file() and card_identity(json.loads(card.read_text())) == ident:
+                return other
         return folder
 
 
