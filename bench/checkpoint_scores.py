@@ -1,11 +1,14 @@
-"""Score every saved checkpoint of a fine-tune on a sweep's *tuning* objects (not a test).
+"""Score every saved checkpoint of a run on a sweep's *tuning* objects (not a test).
 
 Each checkpoint (and the base it started from) gets its own match threshold, chosen by the
 fine-tunes' rule (adapt.evaluation.operating_point) on the sweep's validation objects, and is
 then scored on test-style pairs of the tuning objects, which no fine-tune trains on and which
 are not test objects. It answers whether the validation set picked the right checkpoint, and so
 whether recipe changes (validation size, steps, lr) are worth trying, without looking at the
-test objects.
+test objects. A pretraining folder works the same way (its base is the shipped base of its
+matcher), which is how a longer pretraining stage is judged before it replaces a base;
+``--also lightglue`` scores reference models on the same pairs (the zero-shot targets are
+ratios to LightGlue's accuracies).
 
     .venv/bin/python bench/checkpoint_scores.py --meshes ../shared/meshes/ycb \\
         --split runs/sweep_ycb_v2/results.json --run runs/sweep_ycb_v2/runs/omniglue-n30-XXXX \\
@@ -60,6 +63,8 @@ def main() -> int:
     ap.add_argument("--run", required=True, help="a fine-tune folder (with checkpoints/)")
     ap.add_argument("--pairs-per-object", type=int, default=8)
     ap.add_argument("--recipe", default="quick")
+    ap.add_argument("--also", action="append", default=[],
+                    help="a reference model scored on the same pairs (e.g. lightglue)")  # fmt: skip
     ap.add_argument("--out", required=True, help="JSON file for the scores")
     args = ap.parse_args()
 
@@ -74,13 +79,13 @@ def main() -> int:
     bank = FeatureBank(features_cache_dir(conf), conf["eval"]["device"])
     card = json.loads((run / "card.json").read_text())
     scores = {}
+    models = {**candidates(run), **{name: None for name in args.also}}
     with tempfile.TemporaryDirectory() as tmp:
-        for name, weights in candidates(run).items():
-            spec = (
-                card["matcher"]["name"]
-                if weights is None
-                else str(checkpoint_folder(run, weights, Path(tmp) / name.replace(" ", "_")))
-            )
+        for name, weights in models.items():
+            if weights is not None:
+                spec = str(checkpoint_folder(run, weights, Path(tmp) / name.replace(" ", "_")))
+            else:
+                spec = card["matcher"]["name"] if name == "base" else name
             model = load_eval_model(spec, conf, bank)
             validate_threshold(model, args.meshes, val, conf, True)
             result, _ = evaluate_model(model, datasets, conf, progress=True)
@@ -88,10 +93,14 @@ def main() -> int:
             scores[name] = {
                 "threshold": model.validated["match_threshold"] if model.validated else None,
                 "summary": s,
+                "by_subset": result.by("subset"),
                 "rot_err": [float(p["rot_err"]) for p in result.pairs],
             }
-            acc = {k: round(v, 1) for k, v in s.items() if k.startswith("acc@")}
-            print(name, scores[name]["threshold"], acc, flush=True)
+            print(name, scores[name]["threshold"], flush=True)
+            for subset, sub in scores[name]["by_subset"].items():
+                acc = {k: round(v, 1) for k, v in sub.items() if k.startswith("acc@")}
+                print(f"  {subset}: {acc} near-identity {sub['near_identity']}"
+                      f" failures {sub['failures']}", flush=True)  # fmt: skip
     base = np.asarray(scores["base"]["rot_err"])
     for name, sc in scores.items():
         e = np.asarray(sc["rot_err"])
