@@ -188,8 +188,8 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     )
     print(f"checkpoint: {out}/best.safetensors (card: {out}/card.json)")
     if args.export:
-        path = export_checkpoint(out, args.export)
-        print(f"exported: {path} (card: {Path(args.export) / 'card.json'})")
+        path = export_checkpoint(out, args.export, which=args.which)
+        print(f"exported: {path} ({args.which}; card: {Path(args.export) / 'card.json'})")
     return 0
 
 
@@ -426,10 +426,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--base", default=None, help="checkpoint folder of a previous stage")
     p.add_argument("--out", default=None, help="output folder (default runs/pretrain/NAME-STAGE)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--export", default=None, help="then write a slim fp16 best + card here")
+    p.add_argument("--export", default=None, help="then write slim fp16 weights + card here")
     p.add_argument("--evaluate", default=None, metavar="CKPT", help="only test CKPT")
     p.add_argument("--split", default="test", help="with --evaluate: test | val")
-    p.add_argument("--which", default="best", help="with --evaluate: best | last")
+    p.add_argument("--which", default="best", help="with --evaluate / --export: best | last")
     p.add_argument("--eval-out", default=None, help="with --evaluate: write the JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_config_args(p)

@@ -607,10 +607,12 @@ def export_checkpoint(
 ) -> Path:
     """Write ``dest/best.safetensors`` (``half``: float16) and ``dest/card.json`` from a run.
 
-    Only these two files: no trainer state, metrics or intermediate checkpoints. The card is
-    the run's card plus ``stages`` (every stage of the pipeline: source, preset, steps, best,
-    training seconds), ``total_steps``, ``total_train_s`` and an ``export`` entry (source file
-    and hashes, dtype).
+    Only these two files: no trainer state, metrics or intermediate checkpoints. ``which``:
+    the run's ``best`` weights (by its validation metric) or its ``last`` ones (when the stage
+    is judged by another measure than the one it validates on). The card is the run's card plus
+    ``stages`` (every stage of the pipeline: source, preset, steps, best, training seconds),
+    ``total_steps``, ``total_train_s`` and an ``export`` entry (source file and hashes, which
+    weights and their step, dtype).
     """
     src = checkpoint_weights(run, which)
     card = read_card(Path(run))
@@ -631,6 +633,7 @@ def export_checkpoint(
         "from": str(src),
         "from_sha256": sha256_file(src),
         "which": which,
+        "step": card.get("steps") if which == "last" else (card.get("best") or {}).get("step"),
         "dtype": "float16" if half else "float32",
         "sha256": sha256_file(path),
     }

@@ -204,6 +204,10 @@ def test_pairs_are_deterministic_by_seed_and_index(image_dir):
 
 
 # ----------------------------------------------------------------------------- the job
+def best_step(run):
+    return json.loads((run / "card.json").read_text())["best"]["step"]
+
+
 def test_pretrain_run_resume_export_evaluate(image_dir, tmp_path, capsys):
     torch.set_num_threads(1)
     out, cache = tmp_path / "run", tmp_path / "cache"
@@ -235,6 +239,16 @@ def test_pretrain_run_resume_export_evaluate(image_dir, tmp_path, capsys):
     model = build_matcher(ecard)
     entry = load_base(model, "superglue", export)
     assert entry["kind"] == "checkpoint" and ecard["export"]["dtype"] == "float16"
+    assert ecard["export"]["which"] == "best" and ecard["export"]["step"] == best_step(out)
+    # --which last exports the last weights, and the card says which step they are
+    last_export = tmp_path / "base_last"
+    argv = common + over + ["train.steps=6", "--resume", "--export", str(last_export)]
+    assert main(argv + ["--which", "last"]) == 0
+    lcard = checkpoint_card(last_export)
+    assert lcard["export"]["which"] == "last" and lcard["export"]["step"] == 6
+    last = load_file(str(out / "last.safetensors"))
+    exported = load_file(str(last_export / "best.safetensors"))
+    assert all(torch.equal(last[k].half(), exported[k]) for k in last)
     # a second stage from the first: history carried over
     out2 = tmp_path / "stage2"
     argv = ["pretrain", "--images", str(image_dir), "--out", str(out2), "--quiet", "--base",
