@@ -15,7 +15,9 @@ data:
     val_pairs: {"15,45": 4, "60,90": 4}            # 8 validation scenes -> 64 pairs
 
 train:
-  steps: 2400
+  # 2400 were planned; both bases stopped at 1600 (the lr had decayed to 30 %; session 7 spent
+  # its time on the table). The schedule depends on the step alone, so this reruns them.
+  steps: 1600
   lr: 1.0e-4
   lr_schedule: {type: exp, decay: 0.999, start: 400, warmup: 20}
   val_every: 200
