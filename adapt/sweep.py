@@ -303,10 +303,29 @@ def run_state(folder: Path, ft_conf: dict[str, Any]) -> str:
                 f"{folder} holds a fine-tune of another recipe; delete that folder or choose "
                 "another --out"
             )
+        started = (card.get("base") or {}).get("sha256")
+        current = base_sha256(ft_conf["matcher"]["name"])
+        if started and current and started != current:
+            # the recipe names its base by matcher, not by content: a replaced shipped base
+            # would otherwise reuse fine-tunes of the old one
+            raise SweepError(
+                f"{folder} was fine-tuned from another {ft_conf['matcher']['name']} base "
+                f"(sha256 {started[:12]}, now {current[:12]}); delete that folder or choose "
+                "another --out"
+            )
         done = int(card.get("steps", 0)) >= int(ft_conf["train"]["steps"])
         if done and (folder / "best.safetensors").is_file():
             return "finished"
     return "partial"
+
+
+def base_sha256(matcher: str) -> str | None:
+    """sha256 of the shipped base weights a fine-tune of ``matcher`` starts from (None for
+    lightglue, whose bundled weights come with the installed wheel)."""
+    from adapt.checkpoints import checkpoint_weights, default_base, sha256_file
+
+    base = default_base(matcher)
+    return None if base is None else sha256_file(checkpoint_weights(base))
 
 
 def ensure_finetune(

@@ -451,3 +451,26 @@ def test_the_exclusion_guard_does_not_split_one_fine_tune_in_two(tmp_path):
     other["train"]["steps"] = 1
     (legacy / "card.json").write_text(dump_json({"recipe": other}))
     assert plan.run_folder(tmp_path, "lightglue", 3) != legacy
+
+
+def test_a_fine_tune_of_a_replaced_base_is_not_reused(tmp_path):
+    """The recipe names its base by matcher; a folder trained from other base weights (a
+    shipped base replaced since) must not count as this fine-tune."""
+    from adapt.checkpoints import BASE_DIR
+    from adapt.sweep import base_sha256, finetune_conf, run_state
+
+    if not (BASE_DIR / "superglue" / "best.safetensors").is_file():
+        pytest.skip("no shipped superglue base")
+    conf = build_eval_config("quick", [])
+    split = split_objects([f"obj{i:02d}" for i in range(20)], conf)
+    ft = finetune_conf(conf, "superglue", 3, split)
+    folder = tmp_path / "runs" / "superglue-n3-abc"
+    folder.mkdir(parents=True)
+    (folder / "checkpoint.json").write_text("{}")
+    card = {"recipe": ft, "steps": 0, "base": {"sha256": base_sha256("superglue")}}
+    (folder / "card.json").write_text(dump_json(card))
+    assert run_state(folder, ft) == "partial"
+    card["base"]["sha256"] = "0" * 64
+    (folder / "card.json").write_text(dump_json(card))
+    with pytest.raises(SweepError, match="from another superglue base"):
+        run_state(folder, ft)
