@@ -468,6 +468,13 @@ class PretrainJob:
             raise ConfigError(
                 f"init.source must be scratch or lightglue, got {conf['init']['source']!r}"
             )
+        card_path = self.out / "card.json"
+        if resume and base is None and card_path.is_file():
+            # the weights come from the checkpoint; where they started, and the stages before,
+            # are the run's own (a resumed later stage is not a fresh warm start)
+            started = json.loads(card_path.read_text())
+            self.base_entry = started.get("base") or self.base_entry
+            self.history = list(started.get("history") or [])
         fconf = dict(conf["features"])
         fconf["cache_dir"] = fconf.get("cache_dir") or str(
             Path(conf["data"]["cache_dir"]) / "features"

@@ -257,6 +257,13 @@ def test_pretrain_run_resume_export_evaluate(image_dir, tmp_path, capsys):
     card2 = json.loads((out2 / "card.json").read_text())
     assert card2["history"][0]["preset"] == "sh100" and card2["history"][0]["steps"] == 6
     assert card2["base"]["kind"] == "checkpoint"
+    # resuming that stage (without --base) keeps where it started and the stages before
+    argv2 = ["pretrain", "--images", str(image_dir), "--out", str(out2), "--quiet", "--resume",
+             "--matcher", "superglue", "data.homography.preset=sh200"]  # fmt: skip
+    assert main(argv2 + over + ["train.steps=2"]) == 0
+    card3 = json.loads((out2 / "card.json").read_text())
+    assert card3["steps"] == 2 and card3["history"] == card2["history"]
+    assert card3["base"] == card2["base"]
     # evaluation of a checkpoint on the test images
     res_path = tmp_path / "eval.json"
     argv = ["pretrain", "--images", str(image_dir), "--evaluate", str(out), "--quiet",
