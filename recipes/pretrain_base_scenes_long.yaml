@@ -15,9 +15,10 @@ data:
     val_pairs: {"15,45": 4, "60,90": 4}            # 8 validation scenes -> 64 pairs
 
 train:
-  # 2400 were planned; both bases stopped at 1600 (the lr had decayed to 30 %; session 7 spent
-  # its time on the table). The schedule depends on the step alone, so this reruns them.
-  steps: 1600
+  # 2400 were planned. The shipped bases are step 800 of both matchers, chosen on the sweep's
+  # tuning objects (docs/results/pretrain_bases.md, stage 3): the scene validation F1 ranks
+  # checkpoints differently from YCB. The schedule depends on the step alone.
+  steps: 800
   lr: 1.0e-4
   lr_schedule: {type: exp, decay: 0.999, start: 400, warmup: 20}
   val_every: 200
