@@ -304,8 +304,8 @@ def run_state(folder: Path, ft_conf: dict[str, Any]) -> str:
                 "another --out"
             )
         started = (card.get("base") or {}).get("sha256")
-        current = base_sha256(ft_conf["matcher"]["name"])
-        if started and current and started != current:
+        current = base_sha256(ft_conf["matcher"]["name"]) if started else None
+        if current and started != current:
             # the recipe names its base by matcher, not by content: a replaced shipped base
             # would otherwise reuse fine-tunes of the old one
             raise SweepError(
