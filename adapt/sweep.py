@@ -288,7 +288,9 @@ def card_identity(card: dict[str, Any]) -> dict[str, Any]:
 
 
 def run_state(folder: Path, ft_conf: dict[str, Any]) -> str:
-    """``finished``, ``partial`` (resumable) or ``empty`` for a fine-tune folder.
+    """``finished``, ``partial`` (resumable) or ``empty`` for a fine-tune folder. A run whose
+    steps are done but whose card has no validated ``operating_point`` yet is ``partial``:
+    resuming it only chooses the threshold.
 
     Raises:
         SweepError: the folder holds a run of another recipe.
@@ -314,7 +316,11 @@ def run_state(folder: Path, ft_conf: dict[str, Any]) -> str:
                 "another --out"
             )
         done = int(card.get("steps", 0)) >= int(ft_conf["train"]["steps"])
-        if done and (folder / "best.safetensors").is_file():
+        # a run stopped between its last step and choosing its threshold on validation would
+        # otherwise be scored at the recipe's threshold, under another protocol than its row
+        validated = int((card.get("pairs") or {}).get("val", 0)) > 0
+        chosen = "operating_point" in card or not validated
+        if done and chosen and (folder / "best.safetensors").is_file():
             return "finished"
     return "partial"
 

@@ -474,3 +474,28 @@ def test_a_fine_tune_of_a_replaced_base_is_not_reused(tmp_path):
     (folder / "card.json").write_text(dump_json(card))
     with pytest.raises(SweepError, match="from another superglue base"):
         run_state(folder, ft)
+
+
+def test_a_trained_fine_tune_without_its_threshold_is_resumed(tmp_path):
+    """A run stopped after its last step but before it chose its match threshold on
+    validation must not be scored at the recipe's threshold: it is resumed, which only
+    chooses the threshold."""
+    from adapt.sweep import finetune_conf, run_state
+
+    conf = build_eval_config("quick", [])
+    split = split_objects([f"obj{i:02d}" for i in range(20)], conf)
+    ft = finetune_conf(conf, "lightglue", 3, split)
+    folder = tmp_path / "runs" / "lightglue-n3-abc"
+    folder.mkdir(parents=True)
+    (folder / "checkpoint.json").write_text("{}")
+    (folder / "best.safetensors").write_bytes(b"")
+    card = {"recipe": ft, "steps": ft["train"]["steps"], "pairs": {"train": 8, "val": 4}}
+    (folder / "card.json").write_text(dump_json(card))
+    assert run_state(folder, ft) == "partial"
+    card["operating_point"] = {"match_threshold": 0.1}
+    (folder / "card.json").write_text(dump_json(card))
+    assert run_state(folder, ft) == "finished"
+    card.pop("operating_point")
+    card["pairs"]["val"] = 0  # nothing to choose it on: trained is finished
+    (folder / "card.json").write_text(dump_json(card))
+    assert run_state(folder, ft) == "finished"
