@@ -453,20 +453,29 @@ def test_the_exclusion_guard_does_not_split_one_fine_tune_in_two(tmp_path):
     assert plan.run_folder(tmp_path, "lightglue", 3) != legacy
 
 
+def _started_fine_tune(tmp_path, matcher):
+    """The quick recipe's 3-instance fine-tune of ``matcher`` and a folder that holds a
+    started run of it (a checkpoint pointer, no card yet)."""
+    from adapt.sweep import finetune_conf
+
+    conf = build_eval_config("quick", [])
+    split = split_objects([f"obj{i:02d}" for i in range(20)], conf)
+    ft = finetune_conf(conf, matcher, 3, split)
+    folder = tmp_path / "runs" / f"{matcher}-n3-abc"
+    folder.mkdir(parents=True)
+    (folder / "checkpoint.json").write_text("{}")
+    return ft, folder
+
+
 def test_a_fine_tune_of_a_replaced_base_is_not_reused(tmp_path):
     """The recipe names its base by matcher; a folder trained from other base weights (a
     shipped base replaced since) must not count as this fine-tune."""
     from adapt.checkpoints import BASE_DIR
-    from adapt.sweep import base_sha256, finetune_conf, run_state
+    from adapt.sweep import base_sha256, run_state
 
     if not (BASE_DIR / "superglue" / "best.safetensors").is_file():
         pytest.skip("no shipped superglue base")
-    conf = build_eval_config("quick", [])
-    split = split_objects([f"obj{i:02d}" for i in range(20)], conf)
-    ft = finetune_conf(conf, "superglue", 3, split)
-    folder = tmp_path / "runs" / "superglue-n3-abc"
-    folder.mkdir(parents=True)
-    (folder / "checkpoint.json").write_text("{}")
+    ft, folder = _started_fine_tune(tmp_path, "superglue")
     card = {"recipe": ft, "steps": 0, "base": {"sha256": base_sha256("superglue")}}
     (folder / "card.json").write_text(dump_json(card))
     assert run_state(folder, ft) == "partial"
@@ -480,14 +489,9 @@ def test_a_trained_fine_tune_without_its_threshold_is_resumed(tmp_path):
     """A run stopped after its last step but before it chose its match threshold on
     validation must not be scored at the recipe's threshold: it is resumed, which only
     chooses the threshold."""
-    from adapt.sweep import finetune_conf, run_state
+    from adapt.sweep import run_state
 
-    conf = build_eval_config("quick", [])
-    split = split_objects([f"obj{i:02d}" for i in range(20)], conf)
-    ft = finetune_conf(conf, "lightglue", 3, split)
-    folder = tmp_path / "runs" / "lightglue-n3-abc"
-    folder.mkdir(parents=True)
-    (folder / "checkpoint.json").write_text("{}")
+    ft, folder = _started_fine_tune(tmp_path, "lightglue")
     (folder / "best.safetensors").write_bytes(b"")
     card = {"recipe": ft, "steps": ft["train"]["steps"], "pairs": {"train": 8, "val": 4}}
     (folder / "card.json").write_text(dump_json(card))
