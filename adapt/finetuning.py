@@ -39,6 +39,7 @@ from adapt.recipe import (
     config_with,
     recipe_checks,
     recipe_schema,
+    threshold_pairs,
 )
 from adapt.training import Trainer, load_weights, read_card
 from adapt.training.checkpoint import write_card
@@ -334,16 +335,28 @@ class FinetuneJob:
         return summary
 
     def choose_operating_point(self) -> dict[str, Any] | None:
-        """Choose the best checkpoint's match threshold on the validation pairs
-        (:func:`adapt.evaluation.operating_point.choose_match_threshold`) and write it into the
-        card as ``operating_point``, which ``adapt eval`` then uses. None without validation."""
+        """Choose the best checkpoint's match threshold on the validation objects
+        (:func:`adapt.evaluation.operating_point.choose_match_threshold`, on
+        ``data.threshold_pairs`` pairs per object and baseline) and write it into the card as
+        ``operating_point``, which ``adapt eval`` then uses. None without validation."""
         if self.val_pairs is None or not len(self.val_pairs):
             return None
+        conf = self.conf
+        wanted = threshold_pairs(conf["data"])
+        pairs = self.val_pairs
+        if wanted != threshold_pairs({"val_pairs": conf["data"]["val_pairs"]}):
+            sets = render_sets(
+                self.meshes, self.val_objs, conf["render"], wanted, Path(conf["data"]["cache_dir"]),
+                self.progress, seed_offset=VAL_SEED_OFFSET,
+            )  # fmt: skip
+            pairs = MatchingPairs(sets, self.features, KeypointLabeler(conf["labels"]))
+            pairs.precompute(self.progress, desc="features (operating point)")
         load_weights(checkpoint_weights(self.out, "best"), self.model, strict=True)
         chosen = choose_match_threshold(
-            self.model, self.val_pairs, self.device, PoseEstimator(self.conf["eval"]["pose"])
+            self.model, pairs, self.device, PoseEstimator(conf["eval"]["pose"])
         )
         chosen["val_objects"] = sorted(r.mesh_id for r in self.val_objs)
+        chosen["pairs_per_object"] = wanted
         card = read_card(self.out)
         card["operating_point"] = chosen
         write_card(self.out, card)

@@ -118,6 +118,12 @@ def operating_point(
         out["match_threshold"] = {
             "chosen_on_validation": True,
             **{k: validated.get(k) for k in ("rule", "grid", "val_objects")},
+            # absent from results written before data.threshold_pairs: the val_pairs then
+            **(
+                {"pairs_per_object": validated["pairs_per_object"]}
+                if "pairs_per_object" in validated
+                else {}
+            ),
         }
     if matcher == "lightglue":
         # kornia's adaptive inference: early exit (depth) and point pruning (width); -1 = off

@@ -46,6 +46,11 @@ DATA_DEFAULTS: dict[str, Any] = {
     "seed": 0,  # instance selection
     "pairs": {"easy": 10, "hard": 10},  # training pairs per instance, per baseline
     "val_pairs": {"easy": 3, "hard": 3},  # validation pairs per instance, per baseline
+    # Validation pairs per instance and baseline on which the final match threshold (the
+    # operating point, adapt.evaluation.operating_point) is chosen; None: the val_pairs. It is
+    # rendered once per run, so it can be larger than val_pairs, which every validation during
+    # training pays for.
+    "threshold_pairs": None,
     "cache_dir": "cache",  # renders/ and features/ live here
     "train_keypoints": None,  # train on the top-k of the extracted keypoints (None: all)
 }
@@ -60,9 +65,18 @@ DATA_CHECKS = {
     "pairs.hard": Check("int", low=0),
     "val_pairs.easy": Check("int", low=0),
     "val_pairs.hard": Check("int", low=0),
+    "threshold_pairs.easy": Check("int", low=1),
+    "threshold_pairs.hard": Check("int", low=1),
     "cache_dir": Check("str"),
     "train_keypoints": Check("int", low=1, optional=True),
 }
+
+
+def threshold_pairs(data: Mapping[str, Any]) -> dict[str, int]:
+    """Validation pairs per object and baseline on which the operating point is chosen:
+    ``data.threshold_pairs``, else ``data.val_pairs``."""
+    chosen = data.get("threshold_pairs")
+    return {k: int(v) for k, v in (chosen if chosen is not None else data["val_pairs"]).items()}
 
 
 #: Default of ``eval.val_threshold`` (see :data:`EVAL_DEFAULTS`).

@@ -71,6 +71,8 @@ RESULTS_VERSION = 1
 #: Config keys that do not change the weights a fine-tune produces (left out of its identity).
 RUN_IRRELEVANT = (
     ("data", "cache_dir"),
+    # the operating point is chosen after training; run_state re-chooses a stale one
+    ("data", "threshold_pairs"),
     ("features", "cache_dir"),
     ("features", "device"),
     ("train", "num_workers"),
@@ -319,10 +321,26 @@ def run_state(folder: Path, ft_conf: dict[str, Any]) -> str:
         # a run stopped between its last step and choosing its threshold on validation would
         # otherwise be scored at the recipe's threshold, under another protocol than its row
         validated = int((card.get("pairs") or {}).get("val", 0)) > 0
-        chosen = "operating_point" in card or not validated
+        chosen = operating_point_current(card, ft_conf) or not validated
         if done and chosen and (folder / "best.safetensors").is_file():
             return "finished"
     return "partial"
+
+
+def operating_point_current(card: dict[str, Any], ft_conf: dict[str, Any]) -> bool:
+    """Whether a fine-tune card's ``operating_point`` was chosen by today's rule on the pairs
+    ``ft_conf`` asks for (``data.threshold_pairs``); a card written before that key chose on
+    its ``data.val_pairs``. A stale one is re-chosen on resume, without training."""
+    from adapt.evaluation.operating_point import RULE
+    from adapt.recipe import threshold_pairs
+
+    op = card.get("operating_point")
+    if not op:
+        return False
+    used = op.get("pairs_per_object") or threshold_pairs(
+        {"val_pairs": card.get("recipe", {}).get("data", {}).get("val_pairs", {})}
+    )
+    return op.get("rule") == RULE and dict(used) == threshold_pairs(ft_conf["data"])
 
 
 def base_sha256(matcher: str) -> str | None:

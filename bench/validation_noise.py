@@ -7,7 +7,8 @@ own validation renders, the tuning objects' test-seed renders), and every thresh
 is scored from that one pass (:func:`adapt.evaluation.operating_point.grid_results`). The
 fine-tunes' selection rule (the (checkpoint, threshold) with the highest mean rot acc@5/10/20;
 an earlier checkpoint wins a tie, as in the trainer, and a higher threshold wins a tie, as in the
-operating-point rule) is then replayed on random validation sets of V objects with k pairs per
+operating-point rule of sweeps v3 and v4, before the one-SE rule of bench/threshold_rule.py) is
+then replayed on random validation sets of V objects with k pairs per
 object and subset (``--configs VxK,...``), and what it keeps is scored on the objects *not*
 drawn. Per configuration the output gives the kept model's held-out score, its gain over the
 base (validated by the same rule on the same draw), its regret against the best candidate on the
@@ -36,8 +37,7 @@ from checkpoint_scores import candidates, checkpoint_folder
 
 from adapt.data import MatchingPairs, render_sets
 from adapt.device import resolve_device
-from adapt.evaluation.evaluate import THRESHOLDS
-from adapt.evaluation.operating_point import THRESHOLD_GRID, grid_results
+from adapt.evaluation.operating_point import THRESHOLD_GRID, grid_results, pair_hits
 from adapt.evaluation.pose import PoseEstimator
 from adapt.evaluation.run import (
     FeatureBank,
@@ -51,13 +51,7 @@ from adapt.recipe import VAL_SEED_OFFSET
 from synth.gt import KeypointLabeler
 
 
-def hits(rows: list[dict[str, Any]]) -> np.ndarray:
-    """Per pair: the mean over @5/10/20 deg of (rotation error below the threshold), in 0..1."""
-    rot = np.array([np.inf if r["rot_err"] is None else r["rot_err"] for r in rows], float)
-    return np.mean([rot < t for t in THRESHOLDS], axis=0)
-
-
-def best_threshold(row: np.ndarray) -> int:
+def best_threshold(row: np.ndarray) -> int:  # the sweep v3/v4 rule, before the one-SE rule
     """The index of the best score in ``row`` (thresholds in grid order; ties to the higher)."""
     return len(row) - 1 - int(np.argmax(row[::-1]))
 
@@ -163,7 +157,7 @@ def score_run(args: argparse.Namespace, run: Path, split: dict[str, Any]) -> dic
             pairs = MatchingPairs(list(sets), model.features, labeler)
             pairs.precompute(True, desc=f"features ({name})")
             results = grid_results(model.module, pairs, device, estimator)
-            per_candidate.append([hits(results[th].pairs) for th in THRESHOLD_GRID])
+            per_candidate.append([pair_hits(results[th].pairs) for th in THRESHOLD_GRID])
             rows0 = rows0 or results[THRESHOLD_GRID[0]].pairs
             means = [round(100 * float(h.mean()), 1) for h in per_candidate[-1]]
             print(f"{name}: mean rot acc by threshold {means}", flush=True)

@@ -213,11 +213,11 @@ def test_shipped_bases_are_the_default(meshes, tmp_path, name):
 
 
 def test_operating_point_is_chosen_on_validation_and_used_by_eval(finished):
-    """The card's threshold is the grid value that scores best on the validation pairs, each
+    """The card's threshold is the grid value the rule picks on the validation pairs, each
     grid score is what the model gets when run at that threshold the ordinary way, and `adapt
     eval` scores the checkpoint at it unless eval.match_threshold fixes another."""
     from adapt.evaluation.evaluate import THRESHOLDS, evaluate_pairs, matcher_fn
-    from adapt.evaluation.operating_point import grid_results
+    from adapt.evaluation.operating_point import RULE, grid_results, lowest_within_one_se, pair_hits
     from adapt.evaluation.pose import PoseEstimator
     from adapt.evaluation.run import load_eval_model, model_protocol
 
@@ -227,10 +227,14 @@ def test_operating_point_is_chosen_on_validation_and_used_by_eval(finished):
     assert summary["operating_point"] == op
     assert op["match_threshold"] in op["grid"] and op["pairs"] == len(job.val_pairs)
     assert op["val_objects"] == sorted(r.mesh_id for r in job.val_objs)
-    best = max(op["grid"], key=lambda t: (op["acc_mean"][str(t)], t))
-    assert op["match_threshold"] == best
     estimator = PoseEstimator(job.conf["eval"]["pose"])
     per_threshold = grid_results(job.model, job.val_pairs, job.device, estimator)
+    hits = np.stack([pair_hits(per_threshold[t].pairs) for t in op["grid"]])
+    assert op["rule"] == RULE
+    assert op["match_threshold"] == op["grid"][lowest_within_one_se(hits)]
+    np.testing.assert_allclose(
+        100 * hits.mean(axis=1), [op["acc_mean"][str(t)] for t in op["grid"]]
+    )
     for th in (op["grid"][0], op["grid"][-1]):
         job.model.set_filter_threshold(th)
         ordinary = evaluate_pairs(job.val_pairs, matcher_fn(job.model, job.device), estimator,
@@ -251,6 +255,27 @@ def test_operating_point_is_chosen_on_validation_and_used_by_eval(finished):
     conf["eval"]["match_threshold"] = 0.3
     fixed = load_eval_model(str(ckpt), conf)
     assert fixed.matcher_conf["filter_threshold"] == 0.3 and fixed.validated is None
+
+
+def test_the_operating_point_is_chosen_on_data_threshold_pairs(finished, meshes, tmp_path):
+    """With more threshold pairs than validation pairs, the final threshold is chosen on the
+    larger set (rendered once, after training), and resuming a finished run re-chooses it
+    without training: the kept weights stay as they were."""
+    tmp, job, _, _, _ = finished
+    folder = tmp_path / "ckpt"
+    shutil.copytree(tmp / "ckpt", folder)
+    before = (folder / "best.safetensors").read_bytes()
+    conf = tiny_conf(tmp)
+    conf["data"]["threshold_pairs"] = {"easy": 2, "hard": 1}
+    resumed = FinetuneJob(meshes, conf, folder, resume=True, progress=False)
+    summary = resumed.fit()
+    card = json.loads((folder / "card.json").read_text())
+    op = card["operating_point"]
+    assert summary["operating_point"] == op
+    assert op["pairs_per_object"] == {"easy": 2, "hard": 1}
+    assert len(job.val_pairs) < op["pairs"] <= 3 * len(job.val_objs)
+    assert card["steps"] == job.conf["train"]["steps"]
+    assert (folder / "best.safetensors").read_bytes() == before
 
 
 def test_each_checkpoint_is_validated_at_its_own_operating_point(finished, meshes, tmp_path):

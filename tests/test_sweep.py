@@ -485,10 +485,36 @@ def test_a_fine_tune_of_a_replaced_base_is_not_reused(tmp_path):
         run_state(folder, ft)
 
 
+def test_a_threshold_chosen_by_another_rule_or_on_other_pairs_is_re_chosen(tmp_path):
+    """The operating point is not part of a fine-tune's identity (data.threshold_pairs may
+    change without retraining), so a card whose threshold was chosen on other pairs or by
+    another rule is resumed, which re-chooses it."""
+    from adapt.evaluation.operating_point import RULE
+    from adapt.sweep import recipe_identity, run_state
+
+    ft, folder = _started_fine_tune(tmp_path, "lightglue")
+    (folder / "best.safetensors").write_bytes(b"")
+    card = {"recipe": ft, "steps": ft["train"]["steps"], "pairs": {"train": 8, "val": 4},
+            "operating_point": {"match_threshold": 0.1, "rule": RULE}}  # fmt: skip
+    (folder / "card.json").write_text(dump_json(card))
+    assert run_state(folder, ft) == "finished"  # a card without pairs_per_object: val_pairs
+    more = json.loads(dump_json(ft))
+    more["data"]["threshold_pairs"] = {"easy": 32, "hard": 32}
+    assert recipe_identity(more) == recipe_identity(ft)
+    assert run_state(folder, more) == "partial"
+    card["operating_point"]["pairs_per_object"] = {"easy": 32, "hard": 32}
+    (folder / "card.json").write_text(dump_json(card))
+    assert run_state(folder, more) == "finished"
+    card["operating_point"]["rule"] = "an older rule"
+    (folder / "card.json").write_text(dump_json(card))
+    assert run_state(folder, more) == "partial"
+
+
 def test_a_trained_fine_tune_without_its_threshold_is_resumed(tmp_path):
     """A run stopped after its last step but before it chose its match threshold on
     validation must not be scored at the recipe's threshold: it is resumed, which only
     chooses the threshold."""
+    from adapt.evaluation.operating_point import RULE
     from adapt.sweep import run_state
 
     ft, folder = _started_fine_tune(tmp_path, "lightglue")
@@ -496,7 +522,7 @@ def test_a_trained_fine_tune_without_its_threshold_is_resumed(tmp_path):
     card = {"recipe": ft, "steps": ft["train"]["steps"], "pairs": {"train": 8, "val": 4}}
     (folder / "card.json").write_text(dump_json(card))
     assert run_state(folder, ft) == "partial"
-    card["operating_point"] = {"match_threshold": 0.1}
+    card["operating_point"] = {"match_threshold": 0.1, "rule": RULE}
     (folder / "card.json").write_text(dump_json(card))
     assert run_state(folder, ft) == "finished"
     card.pop("operating_point")

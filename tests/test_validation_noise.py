@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from validation_noise import hits, parse_configs, pick, replay  # noqa: E402
+from validation_noise import parse_configs, pick, replay  # noqa: E402
 
 
 def test_pick_ties_go_to_the_earlier_checkpoint_and_the_higher_threshold():
@@ -21,11 +21,6 @@ def test_pick_ties_go_to_the_earlier_checkpoint_and_the_higher_threshold():
     assert pick(scores) == (0, 2)
     scores[1, 0] = 31.0
     assert pick(scores) == (1, 0)
-
-
-def test_hits_counts_failures_as_misses():
-    rows = [{"rot_err": 3.0}, {"rot_err": 12.0}, {"rot_err": None}]
-    np.testing.assert_allclose(hits(rows), [1.0, 1 / 3, 0.0])
 
 
 def _layout(n_obj: int, per_group: int):

@@ -3,10 +3,20 @@
 A matcher's match-score threshold trades precision for recall, and the best value moves when a
 model is fine-tuned (its scores sharpen or soften): LightGlue's own 0.1 is 12-14 points of pose
 accuracy below 0.02 on YCB tuning objects. So every checkpoint carries the threshold chosen on
-its own validation objects, by one written rule (:func:`choose_match_threshold`): the value of
-:data:`THRESHOLD_GRID` with the highest mean rotation accuracy over @5/10/20 deg, ties to the
-higher threshold (fewer, surer matches). A zero-shot model is given its threshold by the same
+its own validation objects, by one written rule (:func:`choose_match_threshold`): the lowest
+value of :data:`THRESHOLD_GRID` whose mean rotation accuracy over @5/10/20 deg is within one
+paired standard error of the best value's. A zero-shot model is given its threshold by the same
 rule on the same validation objects, so the two rows of a gain differ only in the weights.
+
+Why not simply the best value: on 64 validation pairs the grid's scores differ by less than
+their noise, and the costs are not symmetric. Below its best threshold a matcher keeps more
+matches, most of which RANSAC rejects at little cost; above it, pairs lose their pose. Replayed
+on the 21 tuning objects of the YCB sweep (``bench/threshold_rule.py``: six models, stand-in
+validation sets of 4 objects x 8 + 8 pairs, scored on the held-out tuning objects), the plain
+best value lost on average 1.17 points of mean rot acc against the held-out best threshold and
+the one-SE rule 0.64; doubling the validation pairs took the plain best value only to 0.97, and
+extending the grid down to 0.005 did not help the one-SE rule (0.66).
+docs/results/operating_point.md has the table.
 
 The matcher runs once per pair, at threshold 0; a higher threshold keeps the mutual matches
 whose score exceeds it, which is exactly what the model's own filter does (mutual nearest
@@ -27,8 +37,40 @@ from adapt.evaluation.pose import PoseEstimator
 #: Match-score thresholds tried (probabilities of the mutual match).
 THRESHOLD_GRID: tuple[float, ...] = (0.01, 0.02, 0.05, 0.1, 0.2, 0.3)
 
-#: The rule, as written into cards and protocols.
-RULE = "max mean rot acc@5/10/20 on the validation pairs over the grid; ties to the higher"
+#: The rule, as written into cards and protocols (a card chosen by another rule is re-chosen).
+RULE = (
+    "lowest grid threshold whose mean rot acc@5/10/20 on the validation pairs is within one "
+    "paired SE of the best threshold's"
+)
+
+
+def rotation_hits(rot_err: np.ndarray) -> np.ndarray:
+    """``P`` rotation errors (deg; inf or nan: no pose) -> per pair the mean over @5/10/20 deg
+    of (error below it), in 0..1: each pair's share of the mean rot acc@5/10/20."""
+    rot = np.where(np.isnan(rot_err), np.inf, rot_err)
+    return np.mean([rot < t for t in THRESHOLDS], axis=0)
+
+
+def pair_hits(rows: list[dict[str, Any]]) -> np.ndarray:
+    """:func:`rotation_hits` of per-pair result rows (``rot_err`` None: no pose)."""
+    return rotation_hits(
+        np.array([np.inf if r["rot_err"] is None else r["rot_err"] for r in rows], float)
+    )
+
+
+def lowest_within_one_se(hits: np.ndarray) -> int:
+    """The rule of :data:`RULE` on ``G x P`` per-pair scores (grid thresholds in increasing
+    order x validation pairs): the index of the lowest threshold whose mean score is at most
+    one paired standard error below the best one's (the best one itself if none is)."""
+    means = hits.mean(axis=1)
+    best = int(np.argmax(means))
+    n = hits.shape[1]
+    for t in range(best):
+        d = hits[best] - hits[t]
+        se = float(d.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0
+        if means[best] - means[t] <= se:
+            return t
+    return best
 
 
 def _scored_matches(model: torch.nn.Module, pairs: Any, device: torch.device) -> list[tuple]:
@@ -95,7 +137,7 @@ def choose_match_threshold(
     estimator: PoseEstimator,
     grid: tuple[float, ...] = THRESHOLD_GRID,
 ) -> dict[str, Any]:
-    """The threshold of ``grid`` that scores best on ``pairs`` (see the module docstring).
+    """The threshold of ``grid`` that :data:`RULE` picks on ``pairs`` (see the module docstring).
 
     Args:
         model: a learned matcher with ``set_filter_threshold`` and ``matching_scores0`` output.
@@ -112,11 +154,11 @@ def choose_match_threshold(
     if len(pairs) == 0:
         return {"match_threshold": None, "rule": RULE, "grid": list(grid), "acc_mean": {},
                 "pairs": 0, "summary": {}}  # fmt: skip
-    summaries = {
-        th: r.summary() for th, r in grid_results(model, pairs, device, estimator, grid).items()
-    }
+    results = grid_results(model, pairs, device, estimator, grid)
+    summaries = {th: r.summary() for th, r in results.items()}
     means = {th: float(np.mean([s[f"acc@{t}"] for t in THRESHOLDS])) for th, s in summaries.items()}
-    best = max(grid, key=lambda t: (means[t], t))
+    order = sorted(grid)
+    best = order[lowest_within_one_se(np.stack([pair_hits(results[t].pairs) for t in order]))]
     return {
         "match_threshold": float(best),
         "rule": RULE,

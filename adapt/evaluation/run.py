@@ -399,7 +399,7 @@ def validate_threshold(
     from adapt.device import resolve_device
     from adapt.evaluation.operating_point import choose_match_threshold
     from adapt.evaluation.pose import PoseEstimator
-    from adapt.recipe import VAL_SEED_OFFSET
+    from adapt.recipe import VAL_SEED_OFFSET, threshold_pairs
     from synth.gt import KeypointLabeler
 
     fixed = conf["eval"]["match_threshold"]
@@ -407,9 +407,10 @@ def validate_threshold(
         fixed = fixed.get(model.matcher)
     if fixed is not None or model.module is None or model.validated or not val_objects:
         return
+    wanted = threshold_pairs(conf["data"])
     sets = render_sets(
-        Path(meshes), val_objects, conf["render"], conf["data"]["val_pairs"],
-        Path(conf["data"]["cache_dir"]), progress, seed_offset=VAL_SEED_OFFSET,
+        Path(meshes), val_objects, conf["render"], wanted, Path(conf["data"]["cache_dir"]),
+        progress, seed_offset=VAL_SEED_OFFSET,
     )  # fmt: skip
     pairs = MatchingPairs(sets, model.features, KeypointLabeler(conf["labels"]))
     pairs.precompute(progress, desc=f"features (validation, {model.name})")
@@ -418,6 +419,7 @@ def validate_threshold(
         model.module, pairs, device, PoseEstimator(conf["eval"]["pose"])
     )
     chosen["val_objects"] = sorted(r.mesh_id for r in val_objects)
+    chosen["pairs_per_object"] = wanted
     model.set_validated_threshold(chosen)
     print(
         f"  zero-shot threshold {chosen['match_threshold']} "

@@ -1,0 +1,308 @@
+"""Which operating-point rule picks good match thresholds? Measured on a sweep's *tuning* objects.
+
+Every checkpoint carries the match threshold chosen on its validation objects
+(:mod:`adapt.evaluation.operating_point`). Whether a rule picks well can be measured without the
+test or the validation objects: the tuning objects are split at random into a stand-in
+validation set (V objects, k pairs per object and subset, as the recipe renders) and the rest;
+the rule picks a threshold on the stand-in and that threshold is scored on the rest, against the
+best threshold there (the *regret*, in points of mean rot acc@5/10/20).
+
+Two steps, so that the slow one runs in parallel processes and resumes:
+
+* ``score``: each model (a matcher name = its shipped base, zero-shot; or a fine-tune folder =
+  its kept ``best`` weights, with its card's threshold removed) is matched once per pair at
+  threshold 0 on ``--pairs`` test-style pairs per tuning object and subset, and every threshold
+  of ``--grid`` is scored from that pass (:func:`grid_results`); the per-pair rotation errors go
+  to ``<out>/<model>.json``, skipped when present.
+* ``replay``: the rules of :data:`RULES` replayed on ``--draws`` random stand-in validation sets
+  per configuration ``VxK``, for every model scored, written as a table and a JSON.
+
+    OMP_NUM_THREADS=1 .venv/bin/python bench/threshold_rule.py score \\
+        --meshes ../shared/meshes/ycb --split runs/sweep_ycb_v4/results.json \\
+        --out runs/threshold_rule \\
+        --model omniglue --model runs/sweep_ycb_v4/runs/omniglue-n10-e81d8fc3
+    .venv/bin/python bench/threshold_rule.py replay --out runs/threshold_rule
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from adapt.evaluation.evaluate import THRESHOLDS
+from adapt.evaluation.operating_point import lowest_within_one_se, rotation_hits
+
+#: Thresholds scored per pair (the operating-point grid and one below it).
+SCORED_GRID = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3)
+
+
+def model_name(spec: str) -> str:
+    """``omniglue`` -> ``omniglue-n0``; a fine-tune folder ``omniglue-n10-e81d8fc3`` ->
+    ``omniglue-n10``."""
+    p = Path(spec)
+    if not p.exists():
+        return f"{spec}-n0"
+    return "-".join(p.name.split("-")[:2])
+
+
+def score(args: argparse.Namespace) -> int:
+    from checkpoint_scores import checkpoint_folder
+
+    from adapt.data import MatchingPairs
+    from adapt.device import resolve_device
+    from adapt.evaluation.operating_point import grid_results
+    from adapt.evaluation.pose import PoseEstimator
+    from adapt.evaluation.run import (
+        FeatureBank,
+        build_eval_config,
+        features_cache_dir,
+        load_eval_model,
+        render_test_sets,
+        scan_loadable,
+    )
+    from synth.gt import KeypointLabeler
+
+    split = json.loads(Path(args.split).read_text())["split"]
+    conf = build_eval_config(args.recipe, [f"eval.pairs_per_object={args.pairs}"])
+    conf["eval"]["max_keypoints"] = conf["features"]["extractor"]["max_keypoints"]
+    by_id = {r.mesh_id: r for r in scan_loadable(args.meshes, conf)}
+    sets = render_test_sets(args.meshes, [by_id[i] for i in split["tune"]], conf, True)
+    if args.render_only:
+        return 0
+    bank = FeatureBank(features_cache_dir(conf), conf["eval"]["device"])
+    device = resolve_device(conf["eval"]["device"])
+    estimator = PoseEstimator(conf["eval"]["pose"])
+    labeler = KeypointLabeler(conf["labels"])
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for spec in args.model:
+        path = out / f"{model_name(spec)}.json"
+        if path.is_file():
+            print(f"{path} exists; skipped", flush=True)
+            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            run = Path(spec)
+            if run.exists():
+                spec = str(checkpoint_folder(run, run / "best.safetensors", Path(tmp) / "best"))
+            model = load_eval_model(spec, conf, bank)
+            pairs = MatchingPairs(list(sets), model.features, labeler)
+            pairs.precompute(True, desc=f"features ({model_name(str(run))})")
+            results = grid_results(model.module, pairs, device, estimator, SCORED_GRID)
+        rows = results[SCORED_GRID[0]].pairs
+        payload = {
+            "model": str(run),
+            "grid": list(SCORED_GRID),
+            "objects": [r["mesh_id"] for r in rows],
+            "subsets": [r["subset"] for r in rows],
+            "rot_err": {
+                str(th): [None if r["rot_err"] is None else float(r["rot_err"]) for r in res.pairs]
+                for th, res in results.items()
+            },
+        }
+        path.write_text(json.dumps(payload))
+        means = [round(100 * rotation_hits(errs(payload, th)).mean(), 1) for th in SCORED_GRID]
+        print(f"{path.stem}: mean rot acc by threshold {means}", flush=True)
+    return 0
+
+
+def errs(payload: dict[str, Any], th: float) -> np.ndarray:
+    """Per pair: rotation error in deg at threshold ``th`` (inf where no pose)."""
+    return np.array([np.inf if e is None else e for e in payload["rot_err"][str(th)]], float)
+
+
+def auc_terms(rot_err: np.ndarray) -> np.ndarray:
+    """Per pair: its share of the mean rotation AUC@5/10/20, in 0..1 (a pair at error e adds
+    ``1 - e/t`` below each threshold t): a smoother score than the accuracy steps."""
+    return np.mean([np.clip(1 - rot_err / t, 0, 1) for t in THRESHOLDS], axis=0)
+
+
+def _argmax_high(row: np.ndarray) -> int:
+    return len(row) - 1 - int(np.argmax(row[::-1]))
+
+
+def _argmax_low(row: np.ndarray) -> int:
+    return int(np.argmax(row))
+
+
+def _smoothed(row: np.ndarray) -> int:
+    """Best mean of each threshold and its grid neighbours (adjacent thresholds' scores are
+    strongly paired, so the neighbours average out part of the noise); ties to the higher."""
+    padded = np.concatenate([row[:1], row, row[-1:]])
+    return _argmax_high((padded[:-2] + padded[1:-1] + padded[2:]) / 3)
+
+
+#: name -> (per-pair score, chooser): the chooser gets ``G x P`` per-pair scores of the stand-in
+#: validation pairs (grid thresholds x pairs) and returns the chosen threshold's index.
+RULES: dict[str, tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], int]]] = {
+    "acc, ties high (current)": (rotation_hits, lambda s: _argmax_high(s.mean(axis=1))),
+    "acc, ties low": (rotation_hits, lambda s: _argmax_low(s.mean(axis=1))),
+    "acc, neighbour-smoothed": (rotation_hits, lambda s: _smoothed(s.mean(axis=1))),
+    "acc, lowest within 1 SE (new)": (rotation_hits, lowest_within_one_se),
+    "auc, ties high": (auc_terms, lambda s: _argmax_high(s.mean(axis=1))),
+    "auc, neighbour-smoothed": (auc_terms, lambda s: _smoothed(s.mean(axis=1))),
+}
+
+
+def replay_model(
+    payload: dict[str, Any],
+    grids: dict[str, list[float]],
+    configs: list[tuple[int, int]],
+    draws: int,
+    seed: int,
+) -> dict[str, Any]:
+    """The rules on random stand-in validation sets of one model's tuning-object pairs.
+
+    Args:
+        payload: what ``score`` wrote for the model.
+        grids: ``{name: thresholds}`` the rules choose among (each a subset of the scored ones).
+        configs: ``(V, k)``: V stand-in validation objects, k pairs per object and subset.
+
+    Returns:
+        ``{"all_objects": [...], "VxK": {"<grid> / <rule>": {"regret", "regret_sd",
+        "chosen": {threshold: share}}}}``; regrets in points of mean rot acc on the objects not
+        drawn, against the best of *all* scored thresholds there, so grids compare.
+    """
+    scored = [float(t) for t in payload["grid"]]
+    e = np.stack([errs(payload, th) for th in scored])  # G x P
+    acc = rotation_hits(e)
+    scores = {name: fn(e) for name, (fn, _) in RULES.items()}
+    combos = {
+        f"{g} / {name}": ([scored.index(t) for t in ths], name)
+        for g, ths in grids.items()
+        for name in RULES
+    }
+    objects = np.array(payload["objects"])
+    subsets = np.array(payload["subsets"])
+    ids = np.unique(objects)
+    rng = np.random.default_rng(seed)
+    out: dict[str, Any] = {"all_objects": (100 * acc.mean(axis=1)).round(2).tolist()}
+    for n_obj, k in configs:
+        regrets: dict[str, list[float]] = {c: [] for c in combos}
+        chosen: dict[str, list[int]] = {c: [] for c in combos}
+        for _ in range(draws):
+            drawn = rng.choice(ids, size=n_obj, replace=False)
+            idx = np.concatenate(
+                [
+                    rng.choice(
+                        np.flatnonzero((objects == o) & (subsets == s)), size=k, replace=False
+                    )
+                    for o in drawn
+                    for s in np.unique(subsets[objects == o])
+                ]
+            )
+            held = 100 * acc[:, ~np.isin(objects, drawn)].mean(axis=1)
+            for c, (rows, name) in combos.items():
+                t = rows[RULES[name][1](scores[name][rows][:, idx])]
+                regrets[c].append(float(held.max() - held[t]))
+                chosen[c].append(t)
+        out[f"{n_obj}x{k}"] = {
+            c: {
+                "regret": float(np.mean(regrets[c])),
+                "regret_sd": float(np.std(regrets[c])),
+                "chosen": {
+                    str(scored[t]): float(np.mean(np.array(chosen[c]) == t))
+                    for t in sorted(set(chosen[c]))
+                },
+            }
+            for c in combos
+        }
+    return out
+
+
+def replay(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    files = sorted(p for p in out.glob("*-n*.json"))
+    if not files:
+        raise SystemExit(f"no scored models in {out}; run `score` first")
+    grids = {}
+    for item in args.grid:
+        name, _, values = item.partition("=")
+        grids[name] = [float(x) for x in values.split(",")]
+    per_model = {}
+    scored: list[float] = []
+    for p in files:
+        payload = json.loads(p.read_text())
+        scored = payload["grid"]
+        per_model[p.stem] = replay_model(payload, grids, args.configs, args.draws, args.seed)
+    lines = [
+        "Mean rot acc@5/10/20 (%) on all the tuning objects' pairs, per scored threshold:",
+        "",
+        "| model | " + " | ".join(str(t) for t in scored) + " |",
+        "|---|" + "---:|" * len(scored),
+        *(
+            f"| {m} | " + " | ".join(f"{v:.1f}" for v in r["all_objects"]) + " |"
+            for m, r in per_model.items()
+        ),
+        "",
+        f"Regret: the best scored threshold on the held-out tuning objects minus the rule's "
+        f"threshold there, in points of mean rot acc@5/10/20, mean over {args.draws} draws of "
+        f"the stand-in validation objects. Grids: "
+        + "; ".join(f"{g} = {v}" for g, v in grids.items()),
+        "",
+        "| stand-in validation | grid / rule | " + " | ".join(per_model) + " | mean |",
+        "|---|---|" + "---:|" * (len(per_model) + 1),
+    ]
+    summary: dict[str, dict[str, float]] = {}
+    for n_obj, k in args.configs:
+        cfg = f"{n_obj}x{k}"
+        for combo in next(iter(per_model.values()))[cfg]:
+            vals = [m[cfg][combo]["regret"] for m in per_model.values()]
+            summary.setdefault(cfg, {})[combo] = float(np.mean(vals))
+            cells = " | ".join(f"{v:.2f}" for v in vals)
+            lines.append(
+                f"| {n_obj} obj x {k}+{k} ({2 * n_obj * k} pairs) | {combo} | {cells} "
+                f"| **{np.mean(vals):.2f}** |"
+            )
+    table = "\n".join(lines)
+    print(table)
+    (out / "replay.md").write_text(table + "\n")
+    (out / "replay.json").write_text(
+        json.dumps(
+            {"grids": grids, "draws": args.draws, "summary": summary, "models": per_model},
+            indent=1,
+        )
+    )
+    return 0
+
+
+def parse_configs(text: str) -> list[tuple[int, int]]:
+    """``"4x8,4x16"`` -> ``[(4, 8), (4, 16)]`` (objects x pairs per object and subset)."""
+    return [(int(v), int(k)) for v, _, k in (item.partition("x") for item in text.split(","))]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("score", help="per-pair errors of each model at every scored threshold")
+    s.add_argument("--meshes", required=True)
+    s.add_argument("--split", required=True, help="a sweep's results.json (its 'split')")
+    s.add_argument("--model", action="append", default=[], help="matcher name or fine-tune folder")
+    s.add_argument("--pairs", type=int, default=16, help="per tuning object and subset")
+    s.add_argument("--recipe", default="quick")
+    s.add_argument("--render-only", action="store_true", help="render the pairs, then stop")
+    s.add_argument("--out", required=True, help="folder of per-model JSONs")
+    r = sub.add_parser("replay", help="replay the rules on stand-in validation sets")
+    r.add_argument("--out", required=True, help="the folder `score` wrote")
+    r.add_argument(
+        "--grid",
+        action="append",
+        default=None,
+        help="NAME=t1,t2,... thresholds the rules choose among (repeatable)",
+    )
+    r.add_argument("--configs", type=parse_configs, default=parse_configs("4x4,4x8,4x16,8x8"))
+    r.add_argument("--draws", type=int, default=2000)
+    r.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    if args.cmd == "replay" and not args.grid:
+        args.grid = ["current=0.01,0.02,0.05,0.1,0.2,0.3", "low=0.005,0.01,0.02,0.05,0.1,0.2,0.3"]
+    return score(args) if args.cmd == "score" else replay(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

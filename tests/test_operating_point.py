@@ -1,0 +1,85 @@
+"""The operating-point rule (adapt.evaluation.operating_point) and its replay on tuning objects
+(bench/threshold_rule.py)."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from adapt.evaluation.operating_point import (
+    THRESHOLD_GRID,
+    lowest_within_one_se,
+    pair_hits,
+    rotation_hits,
+)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from threshold_rule import RULES, model_name, replay_model  # noqa: E402
+
+
+def test_hits_count_failures_as_misses():
+    rows = [{"rot_err": 3.0}, {"rot_err": 12.0}, {"rot_err": None}, {"rot_err": float("inf")}]
+    np.testing.assert_allclose(pair_hits(rows), [1.0, 1 / 3, 0.0, 0.0])
+    np.testing.assert_allclose(rotation_hits(np.array([np.nan, 7.0])), [0.0, 2 / 3])
+
+
+def test_the_lowest_threshold_within_one_paired_se_of_the_best_is_kept():
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 2, size=200).astype(float)
+    noisy = base.copy()
+    noisy[:3] = 1 - noisy[:3]  # threshold 0 differs from 1 on 3 of 200 pairs
+    best = np.ones(200)
+    hits = np.stack([noisy, base, best, base])
+    # threshold 2 is far ahead of 0 and 1 (about half the pairs): it is kept
+    assert lowest_within_one_se(hits) == 2
+    # 1 trails 2 by one pair net (2 pairs lost, 1 won: less than the SE of the difference),
+    # so 1 is kept; 0 trails by 20 pairs and is not
+    best = np.ones(200)
+    best[199] = 0.0
+    close = np.ones(200)
+    close[:2] = 0.0
+    hits = np.stack([np.concatenate([np.zeros(20), np.ones(180)]), close, best])
+    assert lowest_within_one_se(hits) == 1
+    # a single pair has no SE: the best value, the lowest of a tie
+    assert lowest_within_one_se(np.array([[0.0], [1.0], [1.0]])) == 1
+    assert lowest_within_one_se(np.array([[1.0], [1.0]])) == 0
+
+
+def test_the_grid_is_increasing():
+    assert list(THRESHOLD_GRID) == sorted(THRESHOLD_GRID)
+
+
+def _payload(n_obj: int, per_subset: int, acc_by_threshold) -> dict:
+    """Every pair of every object scores the same: errors 1 deg (a hit) or 90 (a miss) with
+    the given share of hits at each of the thresholds 0.01, 0.1, 0.3."""
+    rot = {}
+    for th, share in zip((0.01, 0.1, 0.3), acc_by_threshold):
+        k = int(round(share * 2 * per_subset))
+        one = [1.0] * k + [90.0] * (2 * per_subset - k)
+        rot[str(th)] = one * n_obj
+    objects = [f"o{i}" for i in range(n_obj) for _ in range(2 * per_subset)]
+    subsets = [s for _ in range(n_obj) for s in ["easy"] * per_subset + ["hard"] * per_subset]
+    return {"grid": [0.01, 0.1, 0.3], "objects": objects, "subsets": subsets, "rot_err": rot}
+
+
+def test_replay_scores_the_rules_against_the_held_out_best_of_all_scored_thresholds():
+    payload = _payload(6, 4, (0.5, 0.75, 0.25))
+    out = replay_model(payload, {"all": [0.01, 0.1, 0.3], "high": [0.3]}, [(2, 4)], 20, 0)
+    assert out["all_objects"] == pytest.approx([50.0, 75.0, 25.0])
+    cfg = out["2x4"]
+    # identical objects: every rule on the full grid but the smoothed ones finds 0.1 (no
+    # regret); smoothing with the edge neighbours prefers 0.01 here ((50+50+75)/3 > 50)
+    for name in RULES:
+        smoothed = "smoothed" in name
+        assert cfg[f"all / {name}"]["regret"] == pytest.approx(25.0 if smoothed else 0.0)
+        assert cfg[f"all / {name}"]["chosen"] == {"0.01" if smoothed else "0.1": 1.0}
+    # ... and a grid without it pays its distance to the best scored threshold
+    assert cfg["high / acc, ties high (current)"]["regret"] == pytest.approx(50.0)
+
+
+def test_model_names_of_bases_and_fine_tune_folders(tmp_path):
+    assert model_name("omniglue") == "omniglue-n0"
+    run = tmp_path / "superglue-n30-b2e9efff"
+    run.mkdir()
+    assert model_name(str(run)) == "superglue-n30"
