@@ -144,6 +144,8 @@ RULES: dict[str, tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray]
     "acc, ties low": (rotation_hits, lambda s: _argmax_low(s.mean(axis=1))),
     "acc, neighbour-smoothed": (rotation_hits, lambda s: _smoothed(s.mean(axis=1))),
     "acc, lowest within 1 SE (new)": (rotation_hits, lowest_within_one_se),
+    # a reference, not a rule: no validation at all
+    "fixed at the grid's lowest": (rotation_hits, lambda s: 0),
     "auc, ties high": (auc_terms, lambda s: _argmax_high(s.mean(axis=1))),
     "auc, neighbour-smoothed": (auc_terms, lambda s: _smoothed(s.mean(axis=1))),
 }

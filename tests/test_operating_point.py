@@ -70,10 +70,11 @@ def test_replay_scores_the_rules_against_the_held_out_best_of_all_scored_thresho
     cfg = out["2x4"]
     # identical objects: every rule on the full grid but the smoothed ones finds 0.1 (no
     # regret); smoothing with the edge neighbours prefers 0.01 here ((50+50+75)/3 > 50)
+    # (as does the fixed reference, which looks at no validation pair)
     for name in RULES:
-        smoothed = "smoothed" in name
-        assert cfg[f"all / {name}"]["regret"] == pytest.approx(25.0 if smoothed else 0.0)
-        assert cfg[f"all / {name}"]["chosen"] == {"0.01" if smoothed else "0.1": 1.0}
+        lowest = "smoothed" in name or "fixed" in name
+        assert cfg[f"all / {name}"]["regret"] == pytest.approx(25.0 if lowest else 0.0)
+        assert cfg[f"all / {name}"]["chosen"] == {"0.01" if lowest else "0.1": 1.0}
     # ... and a grid without it pays its distance to the best scored threshold
     assert cfg["high / acc, ties high (current)"]["regret"] == pytest.approx(50.0)
 
