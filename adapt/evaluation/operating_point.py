@@ -15,8 +15,10 @@ on the 21 tuning objects of the YCB sweep (``bench/threshold_rule.py``: six mode
 validation sets of 4 objects x 8 + 8 pairs, scored on the held-out tuning objects), the plain
 best value lost on average 1.17 points of mean rot acc against the held-out best threshold and
 the one-SE rule 0.64; doubling the validation pairs took the plain best value only to 0.97, and
-extending the grid down to 0.005 did not help the one-SE rule (0.66).
-docs/results/operating_point.md has the table.
+extending the grid down to 0.005 did not help the one-SE rule (0.66). The rule mostly lands on
+the grid's lowest value there (a fixed 0.01 lost 0.52), but it still looks at the validation
+pairs, so a model whose scores sit elsewhere is not held at 0.01.
+docs/results/operating_point.md has the tables.
 
 The matcher runs once per pair, at threshold 0; a higher threshold keeps the mutual matches
 whose score exceeds it, which is exactly what the model's own filter does (mutual nearest
