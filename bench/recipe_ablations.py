@@ -40,6 +40,9 @@ SETTINGS: dict[str, list[str]] = {
     ],
     "scale_fixed": ["render.camera.fill_fraction=[0.6, 0.6]", "render.camera.scale_jitter=0.0"],
     "l2sp_1": ["train.l2sp=1.0"],
+    # for the stronger OmniGlue / SuperGlue bases (the quick recipe was chosen for LightGlue)
+    "lr_1e-4": ["train.lr=1e-4"],
+    "steps_1200": ["train.steps=1200"],
 }
 
 
@@ -60,6 +63,22 @@ def main() -> int:
     ap.add_argument("--out", default="runs/ablations")
     ap.add_argument("--recipe", default="quick")
     ap.add_argument("--instances", type=int, default=10)
+    ap.add_argument(
+        "--matcher",
+        default=None,
+        help="fine-tune this matcher's shipped base (default: the recipe's)",
+    )
+    ap.add_argument(
+        "--zero-only",
+        action="store_true",
+        help="evaluate the zero-shot base and stop (before settings run side by side)",
+    )
+    ap.add_argument(
+        "--settings-only",
+        action="store_true",
+        help="fine-tune and evaluate the settings, without the zero-shot row or the comparison "
+        "(for settings side by side; a last run without it compares them all)",
+    )
     ap.add_argument(
         "--tuning-from",
         type=int,
@@ -91,11 +110,16 @@ def main() -> int:
     test = [f"eval.test_ids={id_list(tuning)}", *args.overrides]
     print(f"train {len(train)}, validation {len(val)}, tuning objects {len(tuning)}")
 
+    matcher = args.matcher or "lightglue"
     zero = out / "zero" / "eval"
-    if not (zero / "results.json").is_file():
-        run([adapt, "eval", *common, "--ckpt", "lightglue", "--out", str(zero), *evaluate, *test],
-            log)  # fmt: skip
+    if not (zero / "results.json").is_file() and not args.settings_only:
+        # validated on the fine-tunes' validation objects by the same rule as their thresholds
+        run([adapt, "eval", *common, "--ckpt", matcher, "--out", str(zero), *evaluate, *test,
+             f"eval.val_ids={id_list(val)}"], log)  # fmt: skip
+    if args.zero_only:
+        return 0
     compared = [f"zero-shot={zero}"]
+    pick = ["--matcher", args.matcher] if args.matcher else []
     for name in names:
         folder = out / name
         start = time.time()
@@ -103,7 +127,7 @@ def main() -> int:
             ft = [f"data.train_ids={id_list(train)}", f"data.val_ids={id_list(val)}"]
             if (folder / "ckpt" / "checkpoint.json").is_file():
                 ft.insert(0, "--resume")  # an interrupted fine-tune continues (or is done)
-            run([adapt, "finetune", *common, "--out", str(folder / "ckpt"), *ft,
+            run([adapt, "finetune", *common, *pick, "--out", str(folder / "ckpt"), *ft,
                  "train.progress=false", *args.overrides, *SETTINGS[name]], log)  # fmt: skip
             # The setting's overrides are for training only: every setting is scored on the
             # recipe's test renders.
@@ -111,6 +135,8 @@ def main() -> int:
                  "--out", str(folder / "eval"), *evaluate, *test], log)  # fmt: skip
             print(f"  {name}: {time.time() - start:.0f} s")
         compared.append(f"{name}={folder / 'eval'}")
+    if args.settings_only:
+        return 0
     refs = {"zero-shot": "compare.md", "default": "compare_default.md"}
     for ref, file in refs.items():
         if any(c.startswith(f"{ref}=") for c in compared):
