@@ -106,7 +106,9 @@ def score(args: argparse.Namespace) -> int:
             },
         }
         path.write_text(json.dumps(payload))
-        means = [round(100 * rotation_hits(errs(payload, th)).mean(), 1) for th in SCORED_GRID]
+        means = [
+            round(100 * float(rotation_hits(errs(payload, th)).mean()), 1) for th in SCORED_GRID
+        ]
         print(f"{path.stem}: mean rot acc by threshold {means}", flush=True)
     return 0
 
