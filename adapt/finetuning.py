@@ -233,6 +233,7 @@ class FinetuneJob:
         for msg in self.skipped.values():
             log.warning("skipping: %s", msg)
         self.train_objs, self.val_objs = select_instances(loadable, data)
+        threshold_pairs(data)  # a misspelt baseline fails here, not after training
 
         if name != "lightglue":
             # Build the architecture the base was trained with (size, guidance, input width);

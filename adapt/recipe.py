@@ -23,6 +23,7 @@ from adapt.evaluation.pose import PoseEstimator
 from adapt.training import Trainer
 from synth.config import (
     Check,
+    ConfigError,
     check_values,
     deep_update,
     load_recipe,
@@ -74,9 +75,22 @@ DATA_CHECKS = {
 
 def threshold_pairs(data: Mapping[str, Any]) -> dict[str, int]:
     """Validation pairs per object and baseline on which the operating point is chosen:
-    ``data.threshold_pairs``, else ``data.val_pairs``."""
+    ``data.threshold_pairs``, else ``data.val_pairs``.
+
+    Raises:
+        ConfigError: ``data.threshold_pairs`` names another baseline than ``data.val_pairs``.
+    """
     chosen = data.get("threshold_pairs")
-    return {k: int(v) for k, v in (chosen if chosen is not None else data["val_pairs"]).items()}
+    if chosen is None:
+        return {k: int(v) for k, v in data["val_pairs"].items()}
+    unknown = sorted(set(chosen) - set(data["val_pairs"]))
+    if unknown:
+        raise ConfigError(
+            f"data.threshold_pairs has unknown baseline(s) {', '.join(unknown)}; use the keys of "
+            f"data.val_pairs ({', '.join(data['val_pairs'])}), e.g. "
+            "data.threshold_pairs={easy: 16, hard: 16}"
+        )
+    return {k: int(v) for k, v in chosen.items()}
 
 
 #: Default of ``eval.val_threshold`` (see :data:`EVAL_DEFAULTS`).

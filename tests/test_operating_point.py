@@ -84,3 +84,16 @@ def test_model_names_of_bases_and_fine_tune_folders(tmp_path):
     run = tmp_path / "superglue-n30-b2e9efff"
     run.mkdir()
     assert model_name(str(run)) == "superglue-n30"
+
+
+def test_threshold_pairs_default_to_the_validation_pairs_and_name_known_baselines():
+    from adapt.recipe import build_config, threshold_pairs
+    from synth.config import ConfigError
+
+    conf = build_config("quick", [])
+    assert threshold_pairs(conf["data"]) == {"easy": 8, "hard": 8}
+    conf = build_config("quick", ["data.threshold_pairs={easy: 16, hard: 16}"])
+    assert threshold_pairs(conf["data"]) == {"easy": 16, "hard": 16}
+    conf = build_config("quick", ["data.threshold_pairs={easy: 2, hadr: 1}"])
+    with pytest.raises(ConfigError, match="unknown baseline.*hadr"):
+        threshold_pairs(conf["data"])
