@@ -48,6 +48,21 @@ def checkpoint_folder(run: Path, weights: Path, into: Path) -> Path:
     return into
 
 
+def mixed_checkpoint_folder(run: Path, weight: float, into: Path) -> Path:
+    """As :func:`checkpoint_folder`, for the run's ``best`` weights mixed with its base's
+    (:func:`adapt.training.optim.interpolate_weights`, ``weight`` on the fine-tune)."""
+    from safetensors.torch import load_file, save_file
+
+    from adapt.training.optim import interpolate_weights
+
+    card = json.loads((run / "card.json").read_text())
+    folder = checkpoint_folder(run, run / "best.safetensors", into)
+    tuned = load_file(str(run / "best.safetensors"))
+    start = load_file(card["base"]["path"])
+    save_file(interpolate_weights(start, tuned, weight), str(folder / "best.safetensors"))
+    return folder
+
+
 def candidates(run: Path) -> dict[str, Path | None]:
     """``{"base": None, "step N": weights}`` for every checkpoint a fine-tune kept on disk."""
     out: dict[str, Path | None] = {"base": None}

@@ -45,14 +45,25 @@ SCORED_GRID = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3)
 def model_name(spec: str) -> str:
     """``omniglue`` -> ``omniglue-n0``; a fine-tune folder ``omniglue-n10-e81d8fc3`` ->
     ``omniglue-n10``."""
-    p = Path(spec)
+    run, weight = split_mix(spec)
+    p = Path(run)
     if not p.exists():
         return f"{spec}-n0"
-    return "-".join(p.name.split("-")[:2])
+    name = "-".join(p.name.split("-")[:2])
+    return name if weight is None else f"{name}-mix{weight:g}"
+
+
+def split_mix(spec: str) -> tuple[str, float | None]:
+    """``FOLDER@0.5`` -> (FOLDER, 0.5): the fine-tune's weights mixed with its base's, 0.5 on
+    the fine-tune (WiSE-FT); a spec without ``@`` -> (spec, None)."""
+    if "@" not in spec:
+        return spec, None
+    run, weight = spec.rsplit("@", 1)
+    return run, float(weight)
 
 
 def score(args: argparse.Namespace) -> int:
-    from checkpoint_scores import checkpoint_folder
+    from checkpoint_scores import checkpoint_folder, mixed_checkpoint_folder
 
     from adapt.data import MatchingPairs
     from adapt.device import resolve_device
@@ -72,7 +83,7 @@ def score(args: argparse.Namespace) -> int:
     conf = build_eval_config(args.recipe, [f"eval.pairs_per_object={args.pairs}"])
     conf["eval"]["max_keypoints"] = conf["features"]["extractor"]["max_keypoints"]
     by_id = {r.mesh_id: r for r in scan_loadable(args.meshes, conf)}
-    sets = render_test_sets(args.meshes, [by_id[i] for i in split["tune"]], conf, True)
+    sets = render_test_sets(args.meshes, [by_id[i] for i in split[args.objects]], conf, True)
     if args.render_only:
         return 0
     bank = FeatureBank(features_cache_dir(conf), conf["eval"]["device"])
@@ -86,17 +97,22 @@ def score(args: argparse.Namespace) -> int:
         if path.is_file():
             print(f"{path} exists; skipped", flush=True)
             continue
+        name = model_name(spec)
         with tempfile.TemporaryDirectory() as tmp:
-            run = Path(spec)
-            if run.exists():
+            run_spec, weight = split_mix(spec)
+            run = Path(run_spec)
+            if weight is not None:
+                spec = str(mixed_checkpoint_folder(run, weight, Path(tmp) / "best"))
+            elif run.exists():
                 spec = str(checkpoint_folder(run, run / "best.safetensors", Path(tmp) / "best"))
             model = load_eval_model(spec, conf, bank)
             pairs = MatchingPairs(list(sets), model.features, labeler)
-            pairs.precompute(True, desc=f"features ({model_name(str(run))})")
+            pairs.precompute(True, desc=f"features ({name})")
             results = grid_results(model.module, pairs, device, estimator, SCORED_GRID)
         rows = results[SCORED_GRID[0]].pairs
         payload = {
             "model": str(run),
+            "mix_weight": weight,
             "grid": list(SCORED_GRID),
             "objects": [r["mesh_id"] for r in rows],
             "subsets": [r["subset"] for r in rows],
@@ -286,8 +302,20 @@ def main() -> int:
     s = sub.add_parser("score", help="per-pair errors of each model at every scored threshold")
     s.add_argument("--meshes", required=True)
     s.add_argument("--split", required=True, help="a sweep's results.json (its 'split')")
-    s.add_argument("--model", action="append", default=[], help="matcher name or fine-tune folder")
+    s.add_argument(
+        "--model",
+        action="append",
+        default=[],
+        help="matcher name, fine-tune folder, or FOLDER@W (its best mixed with its base, W on it)",
+    )
     s.add_argument("--pairs", type=int, default=16, help="per tuning object and subset")
+    s.add_argument(
+        "--objects",
+        choices=("tune", "test"),
+        default="tune",
+        help="the split's tuning objects (rules, recipes) or, to report a model chosen on them "
+        "beside the sweep's rows, its test objects (with --pairs 20, the sweep's test pairs)",
+    )
     s.add_argument("--recipe", default="quick")
     s.add_argument("--render-only", action="store_true", help="render the pairs, then stop")
     s.add_argument("--out", required=True, help="folder of per-model JSONs")

@@ -646,3 +646,22 @@ def test_tensorboard_used_when_importable(tmp_path, monkeypatch):
     assert ("init", str(tmp_path / "tensorboard"), 4) in calls
     assert ("scalar", "loss", 2) in calls and ("scalar", "loss", 6) in calls
     assert ("scalar", "data_frac", 4) in calls and calls[-1] == ("close",)
+
+
+def test_interpolate_weights_mixes_floats_and_keeps_the_rest_from_the_fine_tune():
+    from adapt.training.optim import interpolate_weights
+
+    start = {"w": torch.zeros(2, 3), "n": torch.tensor(1)}
+    tuned = {"w": torch.ones(2, 3, dtype=torch.float16), "n": torch.tensor(7)}
+    mixed = interpolate_weights(start, tuned, 0.25)
+    assert mixed["w"].dtype == torch.float16
+    assert torch.allclose(mixed["w"].float(), torch.full((2, 3), 0.25))
+    assert mixed["n"].item() == 7
+    assert torch.equal(interpolate_weights(start, tuned, 1.0)["w"], tuned["w"])
+    assert torch.equal(interpolate_weights(start, tuned, 0.0)["w"].float(), start["w"])
+    with pytest.raises(ValueError, match="in \\[0, 1\\]"):
+        interpolate_weights(start, tuned, 1.5)
+    with pytest.raises(ValueError, match="keys: n"):
+        interpolate_weights({"w": start["w"]}, tuned, 0.5)
+    with pytest.raises(ValueError, match="shape: w"):
+        interpolate_weights({"w": torch.zeros(3), "n": start["n"]}, tuned, 0.5)

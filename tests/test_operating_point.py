@@ -15,7 +15,7 @@ from adapt.evaluation.operating_point import (
 )
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from threshold_rule import RULES, model_name, replay_model  # noqa: E402
+from threshold_rule import RULES, model_name, replay_model, split_mix  # noqa: E402
 
 
 def test_hits_count_failures_as_misses():
@@ -84,6 +84,31 @@ def test_model_names_of_bases_and_fine_tune_folders(tmp_path):
     run = tmp_path / "superglue-n30-b2e9efff"
     run.mkdir()
     assert model_name(str(run)) == "superglue-n30"
+    assert model_name(f"{run}@0.5") == "superglue-n30-mix0.5"
+    assert split_mix(f"{run}@0.25") == (str(run), 0.25)
+    assert split_mix("omniglue") == ("omniglue", None)
+
+
+def test_weight_mix_compares_each_model_with_its_base_at_their_own_operating_points():
+    from weight_mix import compare
+
+    def hits(per_threshold):  # G x P hits over 6 objects x (4 easy + 4 hard)
+        return np.array([[v] * 48 for v in per_threshold], float)
+
+    objects = np.array([f"o{i}" for i in range(6) for _ in range(8)])
+    subsets = np.array(([["easy"] * 4 + ["hard"] * 4]) * 6).ravel()
+    base = {"hits": hits([0.5, 0.4, 0.3, 0.2, 0.1, 0.0]), "objects": objects, "subsets": subsets}
+    model = {"hits": hits([0.2, 0.7, 0.3, 0.2, 0.1, 0.0]), "objects": objects, "subsets": subsets}
+    # lowest within one SE of the best: the base at 0.01 (50 %), the model at 0.02 (70 %)
+    out = compare(model, base, 2, 4, 10, 0)
+    for s in ("all", "easy", "hard"):
+        assert out[s]["replay"] == pytest.approx(20.0)
+        assert out[s]["all"] == pytest.approx(20.0)
+        assert out[s]["se_pairs"] == pytest.approx(0.0)
+        assert (out[s]["threshold"], out[s]["base_threshold"]) == (0.02, 0.01)
+    other = dict(base, objects=np.roll(objects, 1))
+    with pytest.raises(SystemExit, match="different pairs"):
+        compare(model, other, 2, 4, 10, 0)
 
 
 def test_threshold_pairs_default_to_the_validation_pairs_and_name_known_baselines():
@@ -97,3 +122,33 @@ def test_threshold_pairs_default_to_the_validation_pairs_and_name_known_baseline
     conf = build_config("quick", ["data.threshold_pairs={easy: 2, hadr: 1}"])
     with pytest.raises(ConfigError, match="unknown baseline.*hadr"):
         threshold_pairs(conf["data"])
+
+
+def test_mixed_checkpoint_folder_holds_the_mixed_weights_without_an_operating_point(tmp_path):
+    import json
+
+    import torch
+    from checkpoint_scores import mixed_checkpoint_folder
+    from safetensors.torch import load_file, save_file
+
+    run = tmp_path / "omniglue-n10-abc"
+    run.mkdir()
+    save_file({"w": torch.zeros(3, dtype=torch.float16)}, str(tmp_path / "base.safetensors"))
+    save_file({"w": torch.ones(3)}, str(run / "best.safetensors"))
+    card = {"base": {"path": str(tmp_path / "base.safetensors")}, "operating_point": {"x": 1}}
+    (run / "card.json").write_text(json.dumps(card))
+    folder = mixed_checkpoint_folder(run, 0.5, tmp_path / "mixed")
+    assert torch.allclose(load_file(str(folder / "best.safetensors"))["w"], torch.full((3,), 0.5))
+    assert "operating_point" not in json.loads((folder / "card.json").read_text())
+    assert load_file(str(run / "best.safetensors"))["w"].sum() == 3  # the run is untouched
+
+
+def test_object_gains_average_each_objects_pairs_and_spot_family_members():
+    from object_gains import FAMILY, object_gains
+
+    objects = np.array(["065-a_cups"] * 2 + ["036_wood_block"] * 2)
+    gains = object_gains((np.array([1.0, 0.0, 0.0, 0.0]), objects), (np.zeros(4), objects))
+    assert gains == {"036_wood_block": 0.0, "065-a_cups": 50.0}
+    assert FAMILY.match("065-a_cups") and not FAMILY.match("036_wood_block")
+    with pytest.raises(SystemExit, match="different pairs"):
+        object_gains((np.zeros(4), objects), (np.zeros(4), objects[::-1]))

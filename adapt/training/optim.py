@@ -4,6 +4,8 @@
 - :func:`make_optimizer`: AdamW over them with the ``lr_schedule`` of :func:`lr_factor`;
 - :func:`restore_conf_lr`: after loading a saved optimizer, the conf's lr / weight decay win;
 - :func:`l2sp_anchor` / :func:`l2sp_penalty`: the L2-SP regulariser towards the starting weights;
+- :func:`interpolate_weights`: a weight-space mix of the starting and the trained weights
+  (WiSE-FT);
 - :func:`grad_scaler`: the fp16 loss scaler (a no-op one otherwise).
 """
 
@@ -139,6 +141,38 @@ def l2sp_anchor(params: list[tuple[str, nn.Parameter]]) -> dict[str, Tensor]:
 def l2sp_penalty(params: list[tuple[str, nn.Parameter]], anchor: Mapping[str, Tensor]) -> Tensor:
     """``sum ||w - w0||^2`` over the trained parameters (in float32)."""
     return sum(((p.float() - anchor[n].float()) ** 2).sum() for n, p in params)
+
+
+def interpolate_weights(
+    start: Mapping[str, Tensor], tuned: Mapping[str, Tensor], weight: float
+) -> dict[str, Tensor]:
+    """``(1 - weight) * start + weight * tuned``, key by key (WiSE-FT, Wortsman et al., CVPR 2022).
+
+    Fine-tuning on a few objects can move a matcher away from what it knew; mixing the trained
+    weights back towards the start keeps part of the gain at less risk. ``weight`` = 1 returns
+    ``tuned``, 0 returns ``start``. Floating-point tensors are mixed in float32 and returned in
+    ``tuned``'s dtype; other tensors (counters, masks) are taken from ``tuned``.
+
+    Raises:
+        ValueError: ``weight`` outside [0, 1], or the two state dicts differ in keys or shapes.
+    """
+    if not 0.0 <= float(weight) <= 1.0:
+        raise ValueError(f"interpolation weight must be in [0, 1], got {weight}")
+    if set(start) != set(tuned):
+        only = sorted(set(start) ^ set(tuned))
+        raise ValueError(f"start and tuned weights differ in keys: {', '.join(only[:10])}")
+    bad = [k for k in tuned if tuple(start[k].shape) != tuple(tuned[k].shape)]
+    if bad:
+        raise ValueError(f"start and tuned weights differ in shape: {', '.join(bad[:10])}")
+    w = float(weight)
+    out = {}
+    for k, t in tuned.items():
+        if t.is_floating_point():
+            mixed = (1.0 - w) * start[k].float() + w * t.float()
+            out[k] = mixed.to(t.dtype)
+        else:
+            out[k] = t.clone()
+    return out
 
 
 def grad_scaler(enabled: bool) -> Any:
