@@ -115,6 +115,7 @@ def score(args: argparse.Namespace) -> int:
             "mix_weight": weight,
             "grid": list(SCORED_GRID),
             "objects": [r["mesh_id"] for r in rows],
+            "pair_ids": [r.get("pair_id") for r in rows],
             "subsets": [r["subset"] for r in rows],
             "rot_err": {
                 str(th): [None if r["rot_err"] is None else float(r["rot_err"]) for r in res.pairs]
