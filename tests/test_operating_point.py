@@ -152,3 +152,41 @@ def test_object_gains_average_each_objects_pairs_and_spot_family_members():
     assert FAMILY.match("065-a_cups") and not FAMILY.match("036_wood_block")
     with pytest.raises(SystemExit, match="different pairs"):
         object_gains((np.zeros(4), objects), (np.zeros(4), objects[::-1]))
+
+
+def test_score_vs_sweep_reads_the_cards_threshold_and_checks_the_pair_ids(tmp_path, capsys):
+    import json
+
+    import score_vs_sweep
+
+    ids = ["a/0000", "a/0001", "a/0002", "a/0003"]
+    rows = [
+        {"pair_id": i, "subset": s, "rot_err": e, "failed": False}
+        for i, s, e in zip(ids, ["easy", "easy", "hard", "hard"], [15.0] * 4)
+    ]
+    (tmp_path / "sweep" / "evals").mkdir(parents=True)
+    for key in ("lightglue-n0", "lightglue-n1"):
+        (tmp_path / "sweep" / "evals" / f"{key}.json").write_text(json.dumps({"pairs": rows}))
+    run = tmp_path / "run"
+    run.mkdir()
+    card = {
+        "operating_point": {"match_threshold": 0.1},
+        "matcher": {"name": "lightglue"},
+        "instances": {"train": ["x"]},
+        "steps": 9,
+        "best": {"step": 9},
+    }
+    (run / "card.json").write_text(json.dumps(card))
+    scores = tmp_path / "scores.json"
+    # every pair within 5 deg at the card's 0.1, none at 0.01
+    payload = {"pair_ids": ids, "rot_err": {"0.01": [None] * 4, "0.1": [1.0] * 4}}
+    scores.write_text(json.dumps(payload))
+    argv = ["x", "--sweep", str(tmp_path / "sweep"), "--scores", str(scores), "--run", str(run)]
+    sys.argv = argv
+    assert score_vs_sweep.main() == 0
+    out = capsys.readouterr().out
+    assert "threshold 0.1" in out and "all  100.0/100.0/100.0 vs lightglue-n0" in out
+    assert "all  100.0/100.0/100.0 vs lightglue-n0 0.0/0.0/100.0: +66.7 ± 0.0" in out
+    scores.write_text(json.dumps(dict(payload, pair_ids=ids[::-1])))
+    with pytest.raises(SystemExit, match="other test pairs"):
+        score_vs_sweep.main()
