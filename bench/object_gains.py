@@ -15,11 +15,11 @@ duplo, toy airplane, wood blocks, marbles) that the training pool also holds.
 from __future__ import annotations
 
 import argparse
-import json
 import re
 from pathlib import Path
 
 import numpy as np
+from score_vs_sweep import sweep_rows
 from weight_mix import load_hits
 
 from adapt.evaluation.operating_point import lowest_within_one_se, rotation_hits
@@ -29,11 +29,8 @@ FAMILY = re.compile(r"^\d{3}-[a-z]_")
 
 def test_hits(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Per test pair: mean rot acc@5/10/20 hit share (0..1) and its object."""
-    rows = json.loads(path.read_text())["pairs"]
-    err = np.array(
-        [np.inf if r["rot_err"] is None or r["failed"] else float(r["rot_err"]) for r in rows]
-    )
-    return rotation_hits(err[None])[0], np.array([r["mesh_id"] for r in rows])
+    ids, _, err = sweep_rows(path)
+    return rotation_hits(err[None])[0], np.array([i.rsplit("/", 1)[0] for i in ids])
 
 
 def tuning_hits(path: Path) -> tuple[np.ndarray, np.ndarray]:
