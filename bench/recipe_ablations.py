@@ -43,6 +43,9 @@ SETTINGS: dict[str, list[str]] = {
     # for the stronger OmniGlue / SuperGlue bases (the quick recipe was chosen for LightGlue)
     "lr_1e-4": ["train.lr=1e-4"],
     "steps_1200": ["train.steps=1200"],
+    # the OmniGlue / SuperGlue bases (9 layers): the first five layers, the input and position
+    # encoders frozen, so that a few instances adapt the late layers and the head only
+    "freeze_early": ["train.train_params=[layers.5,layers.6,layers.7,layers.8,head]"],
 }
 
 
