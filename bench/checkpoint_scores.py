@@ -37,30 +37,34 @@ from adapt.evaluation.run import (
 )
 
 
-def checkpoint_folder(run: Path, weights: Path, into: Path) -> Path:
-    """A folder that ``load_eval_model`` reads as this one checkpoint, without a chosen
-    operating point (so the threshold is chosen for these weights)."""
+def checkpoint_folder(run: Path, weights: Path | dict, into: Path) -> Path:
+    """A folder that ``load_eval_model`` reads as this one checkpoint (a weights file, or a
+    state dict to save), without a chosen operating point (so the threshold is chosen for
+    these weights)."""
     into.mkdir(parents=True)
     card = json.loads((run / "card.json").read_text())
     card.pop("operating_point", None)
     (into / "card.json").write_text(json.dumps(card))
-    shutil.copy(weights, into / "best.safetensors")
+    if isinstance(weights, dict):
+        from safetensors.torch import save_file
+
+        save_file(weights, str(into / "best.safetensors"))
+    else:
+        shutil.copy(weights, into / "best.safetensors")
     return into
 
 
 def mixed_checkpoint_folder(run: Path, weight: float, into: Path) -> Path:
     """As :func:`checkpoint_folder`, for the run's ``best`` weights mixed with its base's
     (:func:`adapt.training.optim.interpolate_weights`, ``weight`` on the fine-tune)."""
-    from safetensors.torch import load_file, save_file
+    from safetensors.torch import load_file
 
     from adapt.training.optim import interpolate_weights
 
     card = json.loads((run / "card.json").read_text())
-    folder = checkpoint_folder(run, run / "best.safetensors", into)
     tuned = load_file(str(run / "best.safetensors"))
     start = load_file(card["base"]["path"])
-    save_file(interpolate_weights(start, tuned, weight), str(folder / "best.safetensors"))
-    return folder
+    return checkpoint_folder(run, interpolate_weights(start, tuned, weight), into)
 
 
 def candidates(run: Path) -> dict[str, Path | None]:

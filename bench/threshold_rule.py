@@ -115,7 +115,7 @@ def score(args: argparse.Namespace) -> int:
             "mix_weight": weight,
             "grid": list(SCORED_GRID),
             "objects": [r["mesh_id"] for r in rows],
-            "pair_ids": [r.get("pair_id") for r in rows],
+            "pair_ids": [r["pair_id"] for r in rows],
             "subsets": [r["subset"] for r in rows],
             "rot_err": {
                 str(th): [None if r["rot_err"] is None else float(r["rot_err"]) for r in res.pairs]
@@ -200,23 +200,13 @@ def replay_model(
     }
     objects = np.array(payload["objects"])
     subsets = np.array(payload["subsets"])
-    ids = np.unique(objects)
     rng = np.random.default_rng(seed)
     out: dict[str, Any] = {"all_objects": (100 * acc.mean(axis=1)).round(2).tolist()}
     for n_obj, k in configs:
         regrets: dict[str, list[float]] = {c: [] for c in combos}
         chosen: dict[str, list[int]] = {c: [] for c in combos}
         for _ in range(draws):
-            drawn = rng.choice(ids, size=n_obj, replace=False)
-            idx = np.concatenate(
-                [
-                    rng.choice(
-                        np.flatnonzero((objects == o) & (subsets == s)), size=k, replace=False
-                    )
-                    for o in drawn
-                    for s in np.unique(subsets[objects == o])
-                ]
-            )
+            drawn, idx = draw_standin(rng, objects, subsets, n_obj, k)
             held = 100 * acc[:, ~np.isin(objects, drawn)].mean(axis=1)
             for c, (rows, name) in combos.items():
                 t = rows[RULES[name][1](scores[name][rows][:, idx])]
@@ -234,6 +224,22 @@ def replay_model(
             for c in combos
         }
     return out
+
+
+def draw_standin(
+    rng: np.random.Generator, objects: np.ndarray, subsets: np.ndarray, n_obj: int, k: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """A stand-in validation set: ``n_obj`` objects drawn at random, and the indices of ``k``
+    random pairs per drawn object and subset."""
+    drawn = rng.choice(np.unique(objects), size=n_obj, replace=False)
+    idx = np.concatenate(
+        [
+            rng.choice(np.flatnonzero((objects == o) & (subsets == s)), size=k, replace=False)
+            for o in drawn
+            for s in np.unique(subsets[objects == o])
+        ]
+    )
+    return drawn, idx
 
 
 def replay(args: argparse.Namespace) -> int:

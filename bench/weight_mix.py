@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from threshold_rule import errs
+from threshold_rule import draw_standin, errs
 
 from adapt.evaluation.operating_point import THRESHOLD_GRID, lowest_within_one_se, rotation_hits
 
@@ -58,20 +58,12 @@ def compare(
     objects, subsets = model["objects"], model["subsets"]
     if not (np.array_equal(objects, base["objects"]) and np.array_equal(subsets, base["subsets"])):
         raise SystemExit("the two score files hold different pairs; score them with one --split")
-    ids = np.unique(objects)
     masks = {"all": np.ones(len(objects), bool)}
     masks.update({s: subsets == s for s in np.unique(subsets)})
     rng = np.random.default_rng(seed)
     replay: dict[str, list[float]] = {s: [] for s in masks}
     for _ in range(draws):
-        drawn = rng.choice(ids, size=n_obj, replace=False)
-        idx = np.concatenate(
-            [
-                rng.choice(np.flatnonzero((objects == o) & (subsets == s)), size=k, replace=False)
-                for o in drawn
-                for s in np.unique(subsets[objects == o])
-            ]
-        )
+        drawn, idx = draw_standin(rng, objects, subsets, n_obj, k)
         held = ~np.isin(objects, drawn)
         tm = lowest_within_one_se(model["hits"][:, idx])
         tb = lowest_within_one_se(base["hits"][:, idx])
