@@ -111,12 +111,10 @@ def _cmd_demo_meshes(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------------------- finetune
 def _cmd_finetune(args: argparse.Namespace) -> int:
-    from adapt.finetuning import for_matcher, run_finetune
+    from adapt.finetuning import run_finetune
     from adapt.recipe import build_config
 
-    conf = build_config(args.recipe, args.overrides)
-    if args.matcher is not None:
-        conf = for_matcher(conf, args.matcher)
+    conf = build_config(args.recipe, args.overrides, matcher=args.matcher)
     if args.instances is not None:
         conf["data"]["instances"] = args.instances
     out = args.out or f"checkpoints/{conf['matcher']['name']}-{Path(args.meshes).name}-" + (

@@ -55,18 +55,6 @@ class FinetuneError(RuntimeError):
     """Bad input detected before any long work."""
 
 
-def for_matcher(conf: dict[str, Any], name: str) -> dict[str, Any]:
-    """``conf`` retargeted to matcher ``name``: that matcher's own defaults, and all of its
-    parameters trained (a recipe's ``train.train_params`` names its own matcher's layers)."""
-    if name == conf["matcher"].get("name"):
-        return conf
-    conf = {**conf, "matcher": {"name": name}, "train": dict(conf["train"])}
-    if conf["train"].get("train_params", "all") != "all":
-        log.warning("matcher %s: train.train_params reset to 'all'", name)
-        conf["train"]["train_params"] = "all"
-    return conf
-
-
 # ----------------------------------------------------------------------------- instances
 def select_instances(
     records: list[MeshRecord], data: dict[str, Any]
@@ -402,7 +390,5 @@ def finetune(
         **overrides: recipe keys, as sections (``data={"instances": 10}``) or dotted keys
             (``**{"data.instances": 10}``), as :func:`adapt.recipe.config_with` reads them.
     """
-    conf = config_with(recipe, overrides)
-    if matcher is not None:
-        conf = for_matcher(conf, matcher)
+    conf = config_with(recipe, overrides, matcher=matcher)
     return run_finetune(meshes, conf, out, base=base, resume=resume, progress=progress)

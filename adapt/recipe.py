@@ -15,6 +15,7 @@ that belong to no single component (``data``, ``eval``, ``sweep``, ``photos``), 
 from __future__ import annotations
 
 import copy
+import logging
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -33,6 +34,8 @@ from synth.config import (
 )
 from synth.gt import KeypointLabeler
 from synth.pipeline import DEFAULT_RENDER_CONF, RENDER_CHECKS
+
+log = logging.getLogger("adapt.recipe")
 
 #: Render seed offset of validation pairs (training 0, test ``eval.seed_offset`` 2000).
 VAL_SEED_OFFSET = 1000
@@ -227,13 +230,37 @@ def recipe_checks() -> dict[str, Check]:
     return eval_checks()
 
 
-def build_config(recipe: str | None, overrides: Sequence[str] | None = None) -> dict:
-    """Defaults < recipe file < ``key=value`` overrides, checked against :func:`recipe_schema`
-    (keys) and :func:`recipe_checks` (values)."""
-    return config_with(recipe, parse_overrides(list(overrides or [])))
+def retarget(conf: Mapping[str, Any], matcher: str) -> dict[str, Any]:
+    """``conf`` (a recipe, merged or as read from its file) retargeted to matcher ``matcher``.
+
+    The matcher section becomes that matcher's own defaults and ``train.train_params`` trains
+    all of its parameters: both name the recipe's own matcher (its options, its layers), which
+    another matcher may not have. Returns ``conf`` unchanged when it already names ``matcher``.
+    Command-line overrides are merged after this (:func:`config_with`), so an explicit
+    ``matcher.*`` or ``train.train_params`` for the new matcher is kept.
+    """
+    section = conf.get("matcher") or {}
+    if matcher == section.get("name", finetune_schema()["matcher"]["name"]):
+        return dict(conf)
+    out = {**conf, "matcher": {"name": matcher}}
+    if (conf.get("train") or {}).get("train_params", "all") != "all":
+        log.warning("matcher %s: the recipe's train.train_params (for its own matcher, %s) "
+                    "reset to 'all'", matcher, section.get("name"))  # fmt: skip
+        out["train"] = {**conf["train"], "train_params": "all"}
+    return out
 
 
-def config_with(recipe: str | None, overrides: Mapping[str, Any]) -> dict:
+def build_config(
+    recipe: str | None, overrides: Sequence[str] | None = None, matcher: str | None = None
+) -> dict:
+    """Defaults < recipe file (retargeted to ``matcher``, :func:`retarget`) < ``key=value``
+    overrides, checked against :func:`recipe_schema` (keys) and :func:`recipe_checks` (values)."""
+    return config_with(recipe, parse_overrides(list(overrides or [])), matcher=matcher)
+
+
+def config_with(
+    recipe: str | None, overrides: Mapping[str, Any], matcher: str | None = None
+) -> dict:
     """:func:`build_config` with Python keyword overrides: whole sections
     (``{"train": {"steps": 40}}``) or dotted keys (``{"train.steps": 40}``), values as given."""
     nested: dict[str, Any] = {}
@@ -243,6 +270,8 @@ def config_with(recipe: str | None, overrides: Mapping[str, Any]) -> dict:
             value = {p: value}
         nested = deep_update(nested, {parts[0]: value})
     conf = load_recipe(recipe) if recipe else {}
+    if matcher is not None:
+        conf = retarget(conf, matcher)
     return check_values(merge(recipe_schema(), deep_update(conf, nested)), recipe_checks())
 
 

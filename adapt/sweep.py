@@ -58,7 +58,7 @@ from adapt.evaluation.run import (
     validate_threshold,
     write_json,
 )
-from adapt.recipe import eval_schema, finetune_part, recipe_schema
+from adapt.recipe import eval_schema, finetune_part, recipe_schema, retarget
 from synth.config import merge
 from synth.gt import KeypointLabeler
 from synth.outputs import check_output_dir
@@ -254,11 +254,10 @@ def finetune_conf(conf: dict[str, Any], matcher: str, n: int, split: Split) -> d
     checkpoint's card (checkpoints/base/<matcher>), so that its base weights load.
     """
     from adapt.checkpoints import checkpoint_card, default_base
-    from adapt.finetuning import for_matcher
 
     ft = finetune_part(conf)
     if matcher != conf["matcher"].get("name"):
-        ft = for_matcher(ft, matcher)
+        ft = retarget(ft, matcher)
         base = default_base(matcher)
         if base is None:  # lightglue: bundled weights, default architecture
             ft["matcher"] = {"name": matcher}

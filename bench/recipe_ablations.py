@@ -45,7 +45,6 @@ SETTINGS: dict[str, list[str]] = {
     "steps_1200": ["train.steps=1200"],
     # the OmniGlue / SuperGlue bases (9 layers): the first five layers, the input and position
     # encoders frozen, so that a few instances adapt the late layers and the head only
-    # (not effective yet with --matcher: adapt.finetuning.for_matcher resets train_params)
     "freeze_early": ["train.train_params=[layers.5,layers.6,layers.7,layers.8,head]"],
 }
 

@@ -198,6 +198,51 @@ def test_resuming_a_finished_run_says_there_is_nothing_to_train(finished, meshes
     assert (tmp_path / "ckpt" / "last.safetensors").read_bytes() == before
 
 
+def test_matcher_retargets_the_recipe_file_and_keeps_command_line_overrides(tmp_path, caplog):
+    from adapt.recipe import build_config
+    from synth.config import resolve_recipe
+
+    late = tmp_path / "late.yaml"
+    late.write_text(
+        f"extends: {resolve_recipe('quick')}\ntrain:\n  train_params: [transformers.8]\n"
+    )
+    own = build_config(str(late))
+    assert own["matcher"]["name"] == "lightglue" and own["train"]["train_params"] == [
+        "transformers.8"
+    ]
+    with caplog.at_level("WARNING", logger="adapt.recipe"):
+        other = build_config(str(late), matcher="omniglue")
+    # the recipe's matcher options and layer names are LightGlue's: neither carries over
+    assert other["matcher"] == {"name": "omniglue"} and other["train"]["train_params"] == "all"
+    assert "reset to 'all'" in caplog.text
+    explicit = build_config(
+        str(late),
+        ["train.train_params=[layers.5,head]", "matcher.size=cpu-small"],
+        matcher="omniglue",
+    )
+    assert explicit["train"]["train_params"] == ["layers.5", "head"]
+    assert explicit["matcher"] == {"name": "omniglue", "size": "cpu-small"}
+    assert build_config(str(late), matcher="lightglue") == own
+
+
+def test_finetune_command_keeps_an_explicit_train_params_for_another_matcher(
+    meshes, tmp_path, capsys, monkeypatch
+):
+    import adapt.finetuning
+
+    seen = {}
+
+    def fake_run(meshes, conf, out, **kw):
+        seen.update(conf)
+        return {"steps_this_run": 0, "steps": 4, "seconds": 0.0, "best": {}}
+
+    monkeypatch.setattr(adapt.finetuning, "run_finetune", fake_run)
+    rc = main(["finetune", "--quiet", "--meshes", str(meshes), "--out", str(tmp_path / "o"),
+               "--matcher", "superglue", "train.train_params=[layers.5,head]"])  # fmt: skip
+    assert rc == 0 and seen["matcher"]["name"] == "superglue"
+    assert seen["train"]["train_params"] == ["layers.5", "head"]
+
+
 @pytest.mark.parametrize("name", ["omniglue", "superglue"])
 def test_shipped_bases_are_the_default(meshes, tmp_path, name):
     from adapt.checkpoints import BASE_DIR
