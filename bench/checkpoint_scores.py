@@ -21,10 +21,16 @@ import argparse
 import json
 import shutil
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from adapt.data import MatchingPairs
+from adapt.device import resolve_device
+from adapt.evaluation.evaluate import EvalResult
+from adapt.evaluation.operating_point import THRESHOLD_GRID, grid_results
+from adapt.evaluation.pose import PoseEstimator
 from adapt.evaluation.run import (
     FeatureBank,
     build_eval_config,
@@ -35,6 +41,38 @@ from adapt.evaluation.run import (
     scan_loadable,
     validate_threshold,
 )
+from synth.gt import KeypointLabeler
+
+
+class GridScorer:
+    """Scores models on rendered pairs of a mesh folder at every threshold of a grid, from one
+    matching pass each (:func:`adapt.evaluation.operating_point.grid_results`), with the
+    recipe's evaluation settings at ``pairs_per_object`` test pairs per object and subset."""
+
+    def __init__(self, recipe: str, meshes: str | Path, pairs_per_object: int) -> None:
+        conf = build_eval_config(recipe, [f"eval.pairs_per_object={pairs_per_object}"])
+        # every model on the recipe's keypoints, as the sweep scores them (same_keypoints)
+        conf["eval"]["max_keypoints"] = conf["features"]["extractor"]["max_keypoints"]
+        self.conf, self.meshes = conf, meshes
+        self.records = {r.mesh_id: r for r in scan_loadable(meshes, conf)}
+        self.bank = FeatureBank(features_cache_dir(conf), conf["eval"]["device"])
+        self.device = resolve_device(conf["eval"]["device"])
+        self.estimator = PoseEstimator(conf["eval"]["pose"])
+        self.labeler = KeypointLabeler(conf["labels"])
+
+    def test_sets(self, ids: Sequence[str]) -> list:
+        """The test-style pair sets (rendered once, then cached) of the objects ``ids``."""
+        return render_test_sets(self.meshes, [self.records[i] for i in ids], self.conf, True)
+
+    def grid(
+        self, spec: str, sets: Sequence, grid: Sequence[float] = THRESHOLD_GRID, name: str = ""
+    ) -> dict[float, EvalResult]:
+        """``{threshold: result}`` of the model ``spec`` (a matcher name or checkpoint folder,
+        as ``adapt eval --ckpt`` reads it) on the pairs of ``sets``."""
+        model = load_eval_model(spec, self.conf, self.bank)
+        pairs = MatchingPairs(list(sets), model.features, self.labeler)
+        pairs.precompute(True, desc=f"features ({name or spec})")
+        return grid_results(model.module, pairs, self.device, self.estimator, tuple(grid))
 
 
 def checkpoint_folder(run: Path, weights: Path | dict, into: Path) -> Path:
@@ -89,13 +127,10 @@ def main() -> int:
 
     split = json.loads(Path(args.split).read_text())["split"]
     run = Path(args.run)
-    conf = build_eval_config(args.recipe, [f"eval.pairs_per_object={args.pairs_per_object}"])
-    conf["eval"]["max_keypoints"] = conf["features"]["extractor"]["max_keypoints"]
-    by_id = {r.mesh_id: r for r in scan_loadable(args.meshes, conf)}
-    tune = [by_id[i] for i in split["tune"]]
-    val = [by_id[i] for i in split["val"]]
-    datasets = render_test_sets(args.meshes, tune, conf, True)
-    bank = FeatureBank(features_cache_dir(conf), conf["eval"]["device"])
+    scorer = GridScorer(args.recipe, args.meshes, args.pairs_per_object)
+    conf, bank = scorer.conf, scorer.bank
+    val = [scorer.records[i] for i in split["val"]]
+    datasets = scorer.test_sets(split["tune"])
     card = json.loads((run / "card.json").read_text())
     scores = {}
     models = {**candidates(run), **{name: None for name in args.also}}

@@ -63,33 +63,13 @@ def split_mix(spec: str) -> tuple[str, float | None]:
 
 
 def score(args: argparse.Namespace) -> int:
-    from checkpoint_scores import checkpoint_folder, mixed_checkpoint_folder
-
-    from adapt.data import MatchingPairs
-    from adapt.device import resolve_device
-    from adapt.evaluation.operating_point import grid_results
-    from adapt.evaluation.pose import PoseEstimator
-    from adapt.evaluation.run import (
-        FeatureBank,
-        build_eval_config,
-        features_cache_dir,
-        load_eval_model,
-        render_test_sets,
-        scan_loadable,
-    )
-    from synth.gt import KeypointLabeler
+    from checkpoint_scores import GridScorer, checkpoint_folder, mixed_checkpoint_folder
 
     split = json.loads(Path(args.split).read_text())["split"]
-    conf = build_eval_config(args.recipe, [f"eval.pairs_per_object={args.pairs}"])
-    conf["eval"]["max_keypoints"] = conf["features"]["extractor"]["max_keypoints"]
-    by_id = {r.mesh_id: r for r in scan_loadable(args.meshes, conf)}
-    sets = render_test_sets(args.meshes, [by_id[i] for i in split[args.objects]], conf, True)
+    scorer = GridScorer(args.recipe, args.meshes, args.pairs)
+    sets = scorer.test_sets(split[args.objects])
     if args.render_only:
         return 0
-    bank = FeatureBank(features_cache_dir(conf), conf["eval"]["device"])
-    device = resolve_device(conf["eval"]["device"])
-    estimator = PoseEstimator(conf["eval"]["pose"])
-    labeler = KeypointLabeler(conf["labels"])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for spec in args.model:
@@ -105,10 +85,7 @@ def score(args: argparse.Namespace) -> int:
                 spec = str(mixed_checkpoint_folder(run, weight, Path(tmp) / "best"))
             elif run.exists():
                 spec = str(checkpoint_folder(run, run / "best.safetensors", Path(tmp) / "best"))
-            model = load_eval_model(spec, conf, bank)
-            pairs = MatchingPairs(list(sets), model.features, labeler)
-            pairs.precompute(True, desc=f"features ({name})")
-            results = grid_results(model.module, pairs, device, estimator, SCORED_GRID)
+            results = scorer.grid(spec, sets, SCORED_GRID, name)
         rows = results[SCORED_GRID[0]].pairs
         payload = {
             "model": str(run),

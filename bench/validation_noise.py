@@ -33,22 +33,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from checkpoint_scores import candidates, checkpoint_folder
+from checkpoint_scores import GridScorer, candidates, checkpoint_folder
 
-from adapt.data import MatchingPairs, render_sets
-from adapt.device import resolve_device
-from adapt.evaluation.operating_point import THRESHOLD_GRID, grid_results, pair_hits
-from adapt.evaluation.pose import PoseEstimator
-from adapt.evaluation.run import (
-    FeatureBank,
-    build_eval_config,
-    features_cache_dir,
-    load_eval_model,
-    render_test_sets,
-    scan_loadable,
-)
+from adapt.data import render_sets
+from adapt.evaluation.operating_point import THRESHOLD_GRID, pair_hits
 from adapt.recipe import VAL_SEED_OFFSET
-from synth.gt import KeypointLabeler
 
 
 def best_threshold(row: np.ndarray) -> int:  # the sweep v3/v4 rule, before the one-SE rule
@@ -129,20 +118,14 @@ def replay(
 
 
 def score_run(args: argparse.Namespace, run: Path, split: dict[str, Any]) -> dict[str, Any]:
-    conf = build_eval_config(args.recipe, [f"eval.pairs_per_object={args.pairs}"])
-    conf["eval"]["max_keypoints"] = conf["features"]["extractor"]["max_keypoints"]
-    by_id = {r.mesh_id: r for r in scan_loadable(args.meshes, conf)}
-    bank = FeatureBank(features_cache_dir(conf), conf["eval"]["device"])
-    device = resolve_device(conf["eval"]["device"])
-    estimator = PoseEstimator(conf["eval"]["pose"])
-    labeler = KeypointLabeler(conf["labels"])
+    scorer = GridScorer(args.recipe, args.meshes, args.pairs)
+    conf = scorer.conf
     val_sets = render_sets(
-        Path(args.meshes), [by_id[i] for i in split["val"]], conf["render"],
+        Path(args.meshes), [scorer.records[i] for i in split["val"]], conf["render"],
         {"easy": args.pairs, "hard": args.pairs}, Path(conf["data"]["cache_dir"]), True,
         seed_offset=VAL_SEED_OFFSET,
     )  # fmt: skip
-    tune_sets = render_test_sets(args.meshes, [by_id[i] for i in split["tune"]], conf, True)
-    sets = [*val_sets, *tune_sets]
+    sets = [*val_sets, *scorer.test_sets(split["tune"])]
     card = json.loads((run / "card.json").read_text())
     cands = candidates(run)
     per_candidate, rows0 = [], None
@@ -153,10 +136,7 @@ def score_run(args: argparse.Namespace, run: Path, split: dict[str, Any]) -> dic
                 if weights is None
                 else str(checkpoint_folder(run, weights, Path(tmp) / name.replace(" ", "_")))
             )
-            model = load_eval_model(spec, conf, bank)
-            pairs = MatchingPairs(list(sets), model.features, labeler)
-            pairs.precompute(True, desc=f"features ({name})")
-            results = grid_results(model.module, pairs, device, estimator)
+            results = scorer.grid(spec, sets, THRESHOLD_GRID, name)
             per_candidate.append([pair_hits(results[th].pairs) for th in THRESHOLD_GRID])
             rows0 = rows0 or results[THRESHOLD_GRID[0]].pairs
             means = [round(100 * float(h.mean()), 1) for h in per_candidate[-1]]

@@ -190,3 +190,27 @@ def test_score_vs_sweep_reads_the_cards_threshold_and_checks_the_pair_ids(tmp_pa
     scores.write_text(json.dumps(dict(payload, pair_ids=ids[::-1])))
     with pytest.raises(SystemExit, match="other test pairs"):
         score_vs_sweep.main()
+
+
+def test_grid_scorer_scores_every_threshold_from_one_matching_pass(demo_meshes, tmp_path):
+    from checkpoint_scores import GridScorer
+
+    from synth.config import resolve_recipe
+
+    recipe = tmp_path / "tiny.yaml"
+    recipe.write_text(
+        f"extends: {resolve_recipe('quick')}\n"
+        f"data: {{cache_dir: {tmp_path / 'cache'}}}\n"
+        "render: {camera: {width: 192, height: 144}, min_correspondences: 300}\n"
+        "features: {extractor: {max_keypoints: 96}}\n"
+    )
+    scorer = GridScorer(str(recipe), demo_meshes, pairs_per_object=1)
+    some = sorted(scorer.records)[:1]
+    results = scorer.grid("lightglue", scorer.test_sets(some), (0.01, 0.9))
+    assert sorted(results) == [0.01, 0.9]
+    low, high = (results[t].pairs for t in (0.01, 0.9))
+    assert [r["pair_id"] for r in low] == [r["pair_id"] for r in high]
+    assert {r["subset"] for r in low} == {"easy", "hard"} and len(low) == 2
+    # one pass, two thresholds: the stricter one keeps a subset of the matches
+    assert all(h["n_matches"] <= lo["n_matches"] for lo, h in zip(low, high))
+    assert sum(r["n_matches"] for r in low) > sum(r["n_matches"] for r in high)
