@@ -396,7 +396,12 @@ def build_parser() -> argparse.ArgumentParser:
         "and a JSON card to --out.",
     )
     p.add_argument("--meshes", required=True, help="folder of target-domain meshes")
-    p.add_argument("--matcher", default=None, help="omniglue | superglue | lightglue")
+    p.add_argument(
+        "--matcher",
+        default=None,
+        help="omniglue | superglue | lightglue: the recipe retargeted to this matcher (its "
+        "matcher section and train.train_params reset; key=value overrides still apply)",
+    )
     p.add_argument("--base", default=None, help="checkpoint folder to start from")
     p.add_argument("--instances", type=int, default=None, help="number of training instances")
     p.add_argument("--out", default=None, help="output folder (default checkpoints/NAME)")
