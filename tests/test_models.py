@@ -413,7 +413,9 @@ def test_cpu_bf16_autocast_trains(name):
     prob_diff = (out["log_assignment"].exp() - ref["log_assignment"].exp()).abs().max()
     assert prob_diff < BF16_MAX_PROB_DIFF[name]
     assert float(loss) == pytest.approx(float(ref_loss), rel=0.02)  # measured at most 0.8 %
-    assert torch.nn.functional.cosine_similarity(grads, ref_grads, dim=0) > 0.99  # >= 0.996
+    # CPU bf16 kernels round differently by CPU: lightglue's cosine was 0.996 where first
+    # measured and is 0.988 on an AMD EPYC (every layer group alike there, 0.980-0.989)
+    assert torch.nn.functional.cosine_similarity(grads, ref_grads, dim=0) > 0.98
     agree = (out["matches0"] == ref["matches0"]).float().mean()
     assert agree > 0.9  # as on CUDA; the untrained TINY models match nothing in either precision
 
