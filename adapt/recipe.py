@@ -37,6 +37,9 @@ from synth.pipeline import DEFAULT_RENDER_CONF, RENDER_CHECKS
 
 log = logging.getLogger("adapt.recipe")
 
+#: The matcher of a recipe that names none (the bundled LightGlue-ALIKED weights).
+DEFAULT_MATCHER = "lightglue"
+
 #: Render seed offset of validation pairs (training 0, test ``eval.seed_offset`` 2000).
 VAL_SEED_OFFSET = 1000
 
@@ -182,7 +185,7 @@ def finetune_schema() -> dict[str, Any]:
             "cache_dir": None,
         },
         "labels": KeypointLabeler.default_conf,
-        "matcher": {"__open__": True, "name": "lightglue"},
+        "matcher": {"__open__": True, "name": DEFAULT_MATCHER},
         "train": {**Trainer.default_conf, "best_metric": "acc_mean", "best_mode": "max"},
         "eval": {"pose": PoseEstimator.default_conf, "val_threshold": VAL_THRESHOLD},
     }
@@ -240,7 +243,7 @@ def retarget(conf: Mapping[str, Any], matcher: str) -> dict[str, Any]:
     ``matcher.*`` or ``train.train_params`` for the new matcher is kept.
     """
     section = conf.get("matcher") or {}
-    if matcher == section.get("name", finetune_schema()["matcher"]["name"]):
+    if matcher == section.get("name", DEFAULT_MATCHER):
         return dict(conf)
     out = {**conf, "matcher": {"name": matcher}}
     if (conf.get("train") or {}).get("train_params", "all") != "all":
