@@ -11,7 +11,10 @@ data:
   instances: 10              # training objects drawn (by data.seed) from --meshes
   val_instances: 4           # held-out validation objects, drawn from the rest
   seed: 0                    # instance selection
-  pairs: {easy: 12, hard: 12}      # training pairs per object, per baseline (GSO Easy/Hard)
+  # Training pairs per object, per baseline (GSO Easy/Hard). 24 + 24 rather than 12 + 12 (same
+  # 600 steps, twice the views): +3.5 +- 1.2 points for OmniGlue, +1.3 +- 1.3 for SuperGlue and
+  # LightGlue at 10 instances on the tuning objects (finetune_ycb_quick.md, sessions 3 and 12).
+  pairs: {easy: 24, hard: 24}
   val_pairs: {easy: 8, hard: 8}    # validation pairs per held-out object, per baseline (64 in all)
   cache_dir: cache           # renders/ and features/ are cached here and reused by reruns
   train_keypoints: 256       # train on the top 256 of the 512 keypoints (halves a CPU step)
