@@ -325,8 +325,29 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from adapt.report import write_report
+    from adapt.report import load_results, merge_results, write_report
 
+    if args.merge:
+        import shutil
+
+        from adapt.evaluation.run import write_json
+
+        sources = []
+        for src in args.merge:
+            res = load_results(src)
+            res["_source"] = str(src)
+            sources.append(res)
+        merged = merge_results(sources)
+        out = Path(args.dir)
+        out.mkdir(parents=True, exist_ok=True)
+        for src in args.merge:  # the match pictures only adapt sweep can draw
+            folder = Path(src) if Path(src).is_dir() else Path(src).parent
+            for name in merged["viz"]["files"]:
+                if (folder / name).is_file() and folder.resolve() != out.resolve():
+                    shutil.copy2(folder / name, out / name)
+        write_json(out / "results.json", merged)
+        n_models = len(merged["models"])
+        print(f"merged {len(sources)} sweeps, {n_models} models: {out / 'results.json'}")
     for path in write_report(args.dir):
         print(path)
     return 0
@@ -525,9 +546,15 @@ def build_parser() -> argparse.ArgumentParser:
         "report",
         help="rebuild a sweep report from its results.json",
         description="Rebuild DIR/table.md, categories.md, results.csv and gains.png from "
-        "DIR/results.json alone (no models, no renders).",
+        "DIR/results.json alone (no models, no renders); with --merge, DIR/results.json is "
+        "first written as the union of several sweeps of one recipe and test set.",
     )
     p.add_argument("dir", help="sweep folder holding results.json")
+    p.add_argument(
+        "--merge", nargs="+", metavar="SWEEP", default=None,
+        help="first write DIR/results.json as the union of these sweeps' models (folders or "
+        "results.json of one recipe, split and test set, e.g. matchers run as separate sweeps)",
+    )  # fmt: skip
     p.set_defaults(func=_cmd_report)
 
     p = sub.add_parser(

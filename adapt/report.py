@@ -105,6 +105,96 @@ def load_results(folder: str | Path) -> dict[str, Any]:
     return res
 
 
+#: Config keys that may differ between sweeps merged into one report (what each one ran).
+MERGEABLE_KEYS = ("matchers", "instances")
+
+
+def merge_results(sources: list[dict[str, Any]]) -> dict[str, Any]:
+    """One sweep result from several ``results.json`` of the same protocol (e.g. matchers or
+    instance counts run as separate sweeps, on other machines): the union of their models.
+
+    The sources must agree on everything but ``sweep.matchers`` / ``sweep.instances``: the
+    config, the split (test, validation and tuning objects, the nested training sets where
+    they overlap), the test pairs and the pictured pairs. A model present in several sources
+    must have the same per-pair outcomes there. Gains and resolution are recomputed.
+
+    Raises:
+        ValueError: naming the source and what differs from the first one.
+    """
+    if not sources:
+        raise ValueError("nothing to merge")
+    first = sources[0]
+
+    def comparable_config(res: dict[str, Any]) -> dict[str, Any]:
+        conf = json.loads(json.dumps(res["config"]))
+        for k in MERGEABLE_KEYS:
+            conf.get("sweep", {}).pop(k, None)
+        return conf
+
+    def split_core(res: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in res["split"].items() if k != "train"}
+
+    models: dict[str, dict[str, Any]] = {}
+    train: dict[str, list[str]] = {}
+    files: dict[str, Any] = {}
+    for i, res in enumerate(sources):
+        where = res.get("_source", f"source {i + 1}")
+        checks = (
+            ("config (other than sweep.matchers / sweep.instances)", comparable_config),
+            ("split", split_core),
+            ("pictured pairs", lambda r: r["viz"]["pairs"]),
+            ("background", lambda r: r.get("background")),
+        )
+        for what, get in checks:
+            if get(res) != get(first):
+                raise ValueError(
+                    f"{where}: its {what} differs from the first sweep's; only "
+                    "sweeps of one recipe, split and test set can be merged"
+                )
+        for n, ids in res["split"]["train"].items():
+            if train.setdefault(n, ids) != ids:
+                raise ValueError(f"{where}: its {n}-instance training set differs")
+        for m in res["models"]:
+            seen = models.setdefault(m["key"], m)
+            if seen["pairs"] != m["pairs"]:
+                raise ValueError(
+                    f"{where}: model {m['key']} has other per-pair outcomes than "
+                    "in an earlier sweep; merge one evaluation of each model"
+                )
+        for name, picture in res["viz"].get("files", {}).items():
+            files.setdefault(name, picture)
+    keys = {row_key(p) for p in first["models"][0]["pairs"]} if first["models"] else set()
+    for key, m in models.items():
+        if {row_key(p) for p in m["pairs"]} != keys:
+            raise ValueError(f"model {key} was evaluated on other test pairs than the rest")
+    matchers = list(dict.fromkeys(m for res in sources for m in res["matchers"]))
+    instances = sorted({int(n) for res in sources for n in res["instances"]})
+    order = {m: i for i, m in enumerate(first["baselines"] + matchers)}
+    ordered = sorted(
+        models.values(),
+        key=lambda m: (
+            m["kind"] != "baseline",
+            order.get(m["matcher"], len(order)),
+            m["instances"] or 0,
+        ),
+    )
+    merged = json.loads(json.dumps(first))
+    merged.pop("_source", None)
+    merged["config"]["sweep"]["matchers"] = matchers
+    merged["config"]["sweep"]["instances"] = instances
+    merged.update(matchers=matchers, instances=instances, models=ordered)
+    merged["split"] = {**first["split"], "train": {k: train[k] for k in sorted(train, key=int)}}
+    merged["viz"] = {"pairs": first["viz"]["pairs"], "files": files}
+    merged["run"] = {
+        "seconds": round(sum(float(r.get("run", {}).get("seconds", 0.0)) for r in sources), 3),
+        "merged_from": [r.get("_source", "") for r in sources],
+        "finished_at": max(str(r.get("run", {}).get("finished_at", "")) for r in sources),
+    }
+    merged["gains"] = compute_gains(merged)
+    merged["resolution"] = resolution(merged, merged["gains"])
+    return merged
+
+
 def _subsets(results: dict[str, Any]) -> list[str]:
     names = {p["subset"] for m in results["models"] for p in m["pairs"]}
     return subset_order(list(names))

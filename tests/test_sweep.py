@@ -529,3 +529,45 @@ def test_a_trained_fine_tune_without_its_threshold_is_resumed(tmp_path):
     card["pairs"]["val"] = 0  # nothing to choose it on: trained is finished
     (folder / "card.json").write_text(dump_json(card))
     assert run_state(folder, ft) == "finished"
+
+
+def test_sweeps_run_apart_merge_into_the_same_report(swept, tmp_path, capsys):
+    _, out, _ = swept
+    full = json.loads((out / "results.json").read_text())
+    assert [m["key"] for m in full["models"]] == ["sift-mnn", "lightglue-n0", "lightglue-n1"]
+    # as if run as two sweeps: zero-shot only (sweep.instances=[0]), then the fine-tune
+    only_zero = json.loads(json.dumps(full))
+    only_zero["models"] = full["models"][:2]
+    only_zero["instances"] = only_zero["config"]["sweep"]["instances"] = [0]
+    only_zero["split"]["train"] = {"0": []}
+    finetuned = json.loads(json.dumps(full))
+    finetuned["models"] = full["models"][1:]
+    for name, res in (("a", only_zero), ("b", finetuned)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.json").write_text(json.dumps(res))
+    for name in full["viz"]["files"]:
+        shutil.copy2(out / name, tmp_path / "b" / name)
+    merged_dir = tmp_path / "merged"
+    assert main(["report", str(merged_dir), "--merge", str(tmp_path / "a"),
+                 str(tmp_path / "b")]) == 0  # fmt: skip
+    merged = json.loads((merged_dir / "results.json").read_text())
+    assert [m["key"] for m in merged["models"]] == [m["key"] for m in full["models"]]
+    assert merged["gains"] == full["gains"] and merged["split"] == full["split"]
+    assert (merged_dir / "table.md").read_text() == (out / "table.md").read_text()
+    for name in full["viz"]["files"]:  # pictures come along from the sweep folders
+        assert (merged_dir / name).is_file(), name
+
+    # a model evaluated twice with other outcomes, or another recipe, is refused
+    from adapt.report import merge_results
+
+    other = json.loads(json.dumps(finetuned))
+    other["models"][0]["pairs"][0]["rot_err"] += 1.0
+    with pytest.raises(ValueError, match="lightglue-n0 has other per-pair outcomes"):
+        merge_results([only_zero, other])
+    other = json.loads(json.dumps(finetuned))
+    other["config"]["train"]["steps"] += 1
+    with pytest.raises(ValueError, match="config .* differs"):
+        merge_results([only_zero, other])
+    capsys.readouterr()
+    assert main(["report", str(tmp_path / "bad"), "--merge", str(tmp_path / "missing")]) == 2
+    assert "adapt sweep" in capsys.readouterr().err
