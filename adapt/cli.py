@@ -325,29 +325,12 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from adapt.report import load_results, merge_results, write_report
+    from adapt.report import merge_sweeps, write_report
 
     if args.merge:
-        import shutil
-
-        from adapt.evaluation.run import write_json
-
-        sources = []
-        for src in args.merge:
-            res = load_results(src)
-            res["_source"] = str(src)
-            sources.append(res)
-        merged = merge_results(sources)
-        out = Path(args.dir)
-        out.mkdir(parents=True, exist_ok=True)
-        for src in args.merge:  # the match pictures only adapt sweep can draw
-            folder = Path(src) if Path(src).is_dir() else Path(src).parent
-            for name in merged["viz"]["files"]:
-                if (folder / name).is_file() and folder.resolve() != out.resolve():
-                    shutil.copy2(folder / name, out / name)
-        write_json(out / "results.json", merged)
+        merged = merge_sweeps(args.merge, args.dir)
         n_models = len(merged["models"])
-        print(f"merged {len(sources)} sweeps, {n_models} models: {out / 'results.json'}")
+        print(f"merged {len(args.merge)} sweeps, {n_models} models: {args.dir}/results.json")
     for path in write_report(args.dir):
         print(path)
     return 0

@@ -37,7 +37,14 @@ from adapt.evaluation.metrics import (
     pairs_needed,
     resolvable_difference,
 )
-from adapt.evaluation.run import dump_json, restore_pairs, row_key, subset_order, summarise
+from adapt.evaluation.run import (
+    dump_json,
+    restore_pairs,
+    row_key,
+    subset_order,
+    summarise,
+    write_json,
+)
 from adapt.protocol import recorded_protocol, require_same_protocol
 
 #: OmniGlue (Jiang et al., "OmniGlue: Generalizable Feature Matching with Foundation Model
@@ -109,7 +116,7 @@ def load_results(folder: str | Path) -> dict[str, Any]:
 MERGEABLE_KEYS = ("matchers", "instances")
 
 
-def merge_results(sources: list[dict[str, Any]]) -> dict[str, Any]:
+def merge_results(sources: list[dict[str, Any]], names: list[str] | None = None) -> dict[str, Any]:
     """One sweep result from several ``results.json`` of the same protocol (e.g. matchers or
     instance counts run as separate sweeps, on other machines): the union of their models.
 
@@ -117,6 +124,7 @@ def merge_results(sources: list[dict[str, Any]]) -> dict[str, Any]:
     config, the split (test, validation and tuning objects, the nested training sets where
     they overlap), the test pairs and the pictured pairs. A model present in several sources
     must have the same per-pair outcomes there. Gains and resolution are recomputed.
+    ``names``: where each source came from (error messages, ``run.merged_from``).
 
     Raises:
         ValueError: naming the source and what differs from the first one.
@@ -124,6 +132,7 @@ def merge_results(sources: list[dict[str, Any]]) -> dict[str, Any]:
     if not sources:
         raise ValueError("nothing to merge")
     first = sources[0]
+    names = names or [f"source {i + 1}" for i in range(len(sources))]
 
     def comparable_config(res: dict[str, Any]) -> dict[str, Any]:
         conf = json.loads(json.dumps(res["config"]))
@@ -137,8 +146,7 @@ def merge_results(sources: list[dict[str, Any]]) -> dict[str, Any]:
     models: dict[str, dict[str, Any]] = {}
     train: dict[str, list[str]] = {}
     files: dict[str, Any] = {}
-    for i, res in enumerate(sources):
-        where = res.get("_source", f"source {i + 1}")
+    for where, res in zip(names, sources):
         checks = (
             ("config (other than sweep.matchers / sweep.instances)", comparable_config),
             ("split", split_core),
@@ -179,7 +187,6 @@ def merge_results(sources: list[dict[str, Any]]) -> dict[str, Any]:
         ),
     )
     merged = json.loads(json.dumps(first))
-    merged.pop("_source", None)
     merged["config"]["sweep"]["matchers"] = matchers
     merged["config"]["sweep"]["instances"] = instances
     merged.update(matchers=matchers, instances=instances, models=ordered)
@@ -187,11 +194,31 @@ def merge_results(sources: list[dict[str, Any]]) -> dict[str, Any]:
     merged["viz"] = {"pairs": first["viz"]["pairs"], "files": files}
     merged["run"] = {
         "seconds": round(sum(float(r.get("run", {}).get("seconds", 0.0)) for r in sources), 3),
-        "merged_from": [r.get("_source", "") for r in sources],
+        "merged_from": names,
         "finished_at": max(str(r.get("run", {}).get("finished_at", "")) for r in sources),
     }
     merged["gains"] = compute_gains(merged)
     merged["resolution"] = resolution(merged, merged["gains"])
+    return merged
+
+
+def merge_sweeps(sources: list[str | Path], out: str | Path) -> dict[str, Any]:
+    """Write ``out/results.json`` as :func:`merge_results` of these sweep folders (or their
+    results.json) and copy their match pictures along; returns the merged results. Nothing is
+    written when the sources do not merge."""
+    import shutil
+
+    merged = merge_results([load_results(s) for s in sources], [str(s) for s in sources])
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    for src in map(Path, sources):
+        folder = src if src.is_dir() else src.parent
+        if folder.resolve() == out.resolve():
+            continue
+        for name in merged["viz"]["files"]:  # the pictures only adapt sweep can draw
+            if (folder / name).is_file():
+                shutil.copy2(folder / name, out / name)
+    write_json(out / "results.json", merged)
     return merged
 
 
