@@ -19,13 +19,12 @@ from pathlib import Path
 import numpy as np
 
 from adapt.compare import EvalRun, compare_runs, load_runs
-
-LABELS = {"lightglue": "LightGlue", "omniglue": "OmniGlue", "superglue": "SuperGlue"}
+from adapt.report import label
 
 
 def _cell(key: str) -> tuple[str, str]:
     matcher, _, n = key.rpartition("-n")
-    return LABELS.get(matcher, matcher), n
+    return label(matcher), n
 
 
 def versus(old: list[EvalRun], new: list[EvalRun], names: tuple[str, str]) -> list[str]:
