@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from adapt.compare import EvalRun, compare_runs, load_runs
+from adapt.compare import CompareError, EvalRun, compare_runs, load_runs
 from adapt.report import label
 
 
@@ -60,7 +60,10 @@ def main() -> int:
     ap.add_argument("--out", help="also write the table here (Markdown)")
     args = ap.parse_args()
     names = tuple(args.names)
-    rows = versus(load_runs(args.old), load_runs(args.new), names)
+    try:
+        rows = versus(load_runs(args.old), load_runs(args.new), names)
+    except CompareError as e:
+        raise SystemExit(f"sweep_versions: {e}") from None
     if not rows:
         raise SystemExit("the two sweeps share no model key")
     text = "\n".join(
