@@ -29,7 +29,12 @@ from adapt.checkpoints import (
 from adapt.data import FrozenFeatures, MatchingPairs, collate, render_sets
 from adapt.device import resolve_device
 from adapt.evaluation.evaluate import EvalResult, evaluate_pairs, matcher_fn
-from adapt.evaluation.operating_point import RULE, THRESHOLD_GRID, choose_match_threshold
+from adapt.evaluation.operating_point import (
+    DEFAULT_SE,
+    THRESHOLD_GRID,
+    choose_match_threshold,
+    rule_text,
+)
 from adapt.evaluation.pose import PoseEstimator
 from adapt.models import MATCHERS, get_matcher
 from adapt.protocol import Protocol, make_protocol, scored_pairs_spec
@@ -139,18 +144,19 @@ def pose_validation(
     device,
     progress: bool,
     threshold: str = VAL_THRESHOLD,
+    n_se: float = DEFAULT_SE,
 ):
     """``validate(model)`` for the trainer: pose accuracy on the validation pairs.
 
     ``threshold``: ``"grid"`` scores each checkpoint at its own operating point (the threshold
-    :func:`choose_match_threshold` picks on these pairs, logged as ``threshold``), so the best
-    checkpoint is chosen by the same rule as its final threshold; ``"model"`` at the matcher's
-    ``filter_threshold``.
+    :func:`choose_match_threshold` picks on these pairs at ``n_se`` standard errors, logged as
+    ``threshold``), so the best checkpoint is chosen by the same rule as its final threshold;
+    ``"model"`` at the matcher's ``filter_threshold``.
     """
 
     def validate(model) -> dict[str, float]:
         if threshold == "grid":
-            chosen = choose_match_threshold(model, pairs, device, estimator)
+            chosen = choose_match_threshold(model, pairs, device, estimator, n_se=n_se)
             s = dict(chosen["summary"])
             s["threshold"] = chosen["match_threshold"]
         else:
@@ -293,7 +299,8 @@ class FinetuneJob:
         validated = None
         if conf["eval"]["val_threshold"] == "grid":
             validated = {
-                "rule": f"{RULE}, for every validated checkpoint",
+                "rule": f"{rule_text(conf['eval']['threshold_se'])}, for every validated "
+                "checkpoint",
                 "grid": [float(t) for t in THRESHOLD_GRID],
                 "val_objects": sorted(r.mesh_id for r in self.val_objs),
             }
@@ -308,9 +315,11 @@ class FinetuneJob:
         validate = None
         if self.val_pairs is not None and len(self.val_pairs):
             estimator = PoseEstimator(self.conf["eval"]["pose"])
+            ev = self.conf["eval"]
             validate = pose_validation(
-                self.val_pairs, estimator, self.device, False, self.conf["eval"]["val_threshold"]
-            )
+                self.val_pairs, estimator, self.device, False, ev["val_threshold"],
+                ev["threshold_se"],
+            )  # fmt: skip
         train_conf = dict(self.conf["train"])
         if not self.progress:
             train_conf["progress"] = False
@@ -342,8 +351,9 @@ class FinetuneJob:
             pairs.precompute(self.progress, desc="features (operating point)")
         load_weights(checkpoint_weights(self.out, "best"), self.model, strict=True)
         chosen = choose_match_threshold(
-            self.model, pairs, self.device, PoseEstimator(conf["eval"]["pose"])
-        )
+            self.model, pairs, self.device, PoseEstimator(conf["eval"]["pose"]),
+            n_se=conf["eval"]["threshold_se"],
+        )  # fmt: skip
         chosen["val_objects"] = sorted(r.mesh_id for r in self.val_objs)
         chosen["pairs_per_object"] = wanted
         card = read_card(self.out)

@@ -20,6 +20,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from adapt.data import FrozenFeatures
+from adapt.evaluation.operating_point import DEFAULT_SE
 from adapt.evaluation.pose import PoseEstimator
 from adapt.training import Trainer
 from synth.config import (
@@ -127,6 +128,10 @@ EVAL_DEFAULTS: dict[str, Any] = {
     # best threshold (OmniGlue on YCB: 0.2 -> 0.1), so "model" can rank checkpoints by how
     # well they suit the base's threshold rather than by how well they match.
     "val_threshold": VAL_THRESHOLD,
+    # The operating-point rule: the lowest grid threshold within this many paired standard
+    # errors of the best one's score on the validation pairs (for every validated checkpoint,
+    # the card's final threshold and a zero-shot row's). 1 reproduces sweeps v5 / v6.
+    "threshold_se": DEFAULT_SE,
     "pose": PoseEstimator.default_conf,
 }
 
@@ -137,6 +142,7 @@ EVAL_CHECKS = {
     "mnn_ratio": Check("float", above=0, high=1, optional=True),
     "which": Check("str", choices=("best", "last")),
     "val_threshold": Check("str", choices=("grid", "model")),
+    "threshold_se": Check("float", low=0),
     "max_keypoints": Check("int", low=1, optional=True),
 }
 
@@ -187,7 +193,11 @@ def finetune_schema() -> dict[str, Any]:
         "labels": KeypointLabeler.default_conf,
         "matcher": {"__open__": True, "name": DEFAULT_MATCHER},
         "train": {**Trainer.default_conf, "best_metric": "acc_mean", "best_mode": "max"},
-        "eval": {"pose": PoseEstimator.default_conf, "val_threshold": VAL_THRESHOLD},
+        "eval": {
+            "pose": PoseEstimator.default_conf,
+            "val_threshold": VAL_THRESHOLD,
+            "threshold_se": DEFAULT_SE,
+        },
     }
 
 
@@ -201,6 +211,7 @@ def finetune_checks() -> dict[str, Check]:
         "labels.neg_th": Check("float", above=0),
         **prefixed("train.", Trainer.conf_checks),
         "eval.val_threshold": EVAL_CHECKS["val_threshold"],
+        "eval.threshold_se": EVAL_CHECKS["threshold_se"],
     }
 
 
@@ -284,5 +295,6 @@ def finetune_part(conf: dict[str, Any]) -> dict[str, Any]:
     out["eval"] = {
         "pose": copy.deepcopy(conf["eval"]["pose"]),
         "val_threshold": conf["eval"].get("val_threshold", VAL_THRESHOLD),
+        "threshold_se": conf["eval"].get("threshold_se", DEFAULT_SE),
     }
     return out

@@ -86,7 +86,12 @@ RUN_IRRELEVANT = (
 #: the behaviour of those runs: at that value a key is left out of the identity, so the older
 #: runs keep their folders and are reused (``eval.val_threshold: model`` = validation at the
 #: matcher's threshold, as before the key existed).
-LEGACY_VALUES: dict[tuple[str, str], Any] = {("eval", "val_threshold"): "model"}
+LEGACY_VALUES: dict[tuple[str, str], Any] = {
+    ("eval", "val_threshold"): "model",
+    # the rule picks each run's best checkpoint, so it is part of a run; runs of sweeps v5 / v6
+    # (before the key, at one SE) keep their folders under eval.threshold_se=1
+    ("eval", "threshold_se"): 1.0,
+}
 
 
 class SweepError(RuntimeError):
@@ -330,7 +335,7 @@ def operating_point_current(card: dict[str, Any], ft_conf: dict[str, Any]) -> bo
     """Whether a fine-tune card's ``operating_point`` was chosen by today's rule on the pairs
     ``ft_conf`` asks for (``data.threshold_pairs``); a card written before that key chose on
     its ``data.val_pairs``. A stale one is re-chosen on resume, without training."""
-    from adapt.evaluation.operating_point import RULE
+    from adapt.evaluation.operating_point import rule_text
     from adapt.recipe import threshold_pairs
 
     op = card.get("operating_point")
@@ -339,7 +344,8 @@ def operating_point_current(card: dict[str, Any], ft_conf: dict[str, Any]) -> bo
     used = op.get("pairs_per_object") or threshold_pairs(
         {"val_pairs": card.get("recipe", {}).get("data", {}).get("val_pairs", {})}
     )
-    return op.get("rule") == RULE and dict(used) == threshold_pairs(ft_conf["data"])
+    rule = rule_text(ft_conf["eval"]["threshold_se"])
+    return op.get("rule") == rule and dict(used) == threshold_pairs(ft_conf["data"])
 
 
 def base_sha256(matcher: str) -> str | None:

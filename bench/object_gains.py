@@ -22,7 +22,7 @@ import numpy as np
 from score_vs_sweep import sweep_rows
 from weight_mix import load_hits
 
-from adapt.evaluation.operating_point import lowest_within_one_se, rotation_hits
+from adapt.evaluation.operating_point import DEFAULT_SE, lowest_within_se, rotation_hits
 
 FAMILY = re.compile(r"^\d{3}-[a-z]_")
 
@@ -33,10 +33,11 @@ def test_hits(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return rotation_hits(err[None])[0], np.array([i.rsplit("/", 1)[0] for i in ids])
 
 
-def tuning_hits(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """As :func:`test_hits`, at the operating-point rule's pick on all the tuning pairs."""
+def tuning_hits(path: Path, n_se: float = DEFAULT_SE) -> tuple[np.ndarray, np.ndarray]:
+    """As :func:`test_hits`, at the operating-point rule's pick (``n_se`` standard errors) on
+    all the tuning pairs."""
     h = load_hits(path)
-    return h["hits"][lowest_within_one_se(h["hits"])], h["objects"]
+    return h["hits"][lowest_within_se(h["hits"], n_se)], h["objects"]
 
 
 def object_gains(model: tuple, base: tuple) -> dict[str, float]:
@@ -64,6 +65,13 @@ def main() -> int:
     ap.add_argument("--sweep", required=True, help="a sweep folder (its evals/*.json)")
     ap.add_argument("--scores", required=True, help="threshold_rule.py score files, same models")
     ap.add_argument("--out", help="write the table (markdown)")
+    ap.add_argument(
+        "--threshold-se",
+        type=float,
+        default=DEFAULT_SE,
+        help="the operating-point rule's standard errors for the tuning scores (1: the rule of "
+        "sweeps v5 / v6 and of docs/results/weight_mix/objects.md)",
+    )
     args = ap.parse_args()
     evals, scores = Path(args.sweep) / "evals", Path(args.scores)
     lines = [
@@ -83,7 +91,8 @@ def main() -> int:
             continue
         test = object_gains(test_hits(path), test_hits(evals / f"{matcher}-n0.json"))
         tune = object_gains(
-            tuning_hits(scores / f"{name}.json"), tuning_hits(scores / f"{matcher}-n0.json")
+            tuning_hits(scores / f"{name}.json", args.threshold_se),
+            tuning_hits(scores / f"{matcher}-n0.json", args.threshold_se),
         )
         lines.append(f"| {name} | {summary(test)} | {summary(tune)} |")
         for o, g in test.items():

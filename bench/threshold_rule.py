@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from adapt.evaluation.evaluate import THRESHOLDS
-from adapt.evaluation.operating_point import lowest_within_one_se, rotation_hits
+from adapt.evaluation.operating_point import lowest_within_se, rotation_hits
 
 #: Thresholds scored per pair (the operating-point grid and one below it).
 SCORED_GRID = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3)
@@ -136,10 +136,12 @@ def _smoothed(row: np.ndarray) -> int:
 #: name -> (per-pair score, chooser): the chooser gets ``G x P`` per-pair scores of the stand-in
 #: validation pairs (grid thresholds x pairs) and returns the chosen threshold's index.
 RULES: dict[str, tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], int]]] = {
-    "acc, ties high (current)": (rotation_hits, lambda s: _argmax_high(s.mean(axis=1))),
+    "acc, ties high (to session 9)": (rotation_hits, lambda s: _argmax_high(s.mean(axis=1))),
     "acc, ties low": (rotation_hits, lambda s: _argmax_low(s.mean(axis=1))),
     "acc, neighbour-smoothed": (rotation_hits, lambda s: _smoothed(s.mean(axis=1))),
-    "acc, lowest within 1 SE (new)": (rotation_hits, lowest_within_one_se),
+    "acc, lowest within 1 SE (sessions 10-14)": (rotation_hits, lambda s: lowest_within_se(s, 1)),
+    "acc, lowest within 2 SE (current)": (rotation_hits, lambda s: lowest_within_se(s, 2)),
+    "acc, lowest within 3 SE": (rotation_hits, lambda s: lowest_within_se(s, 3)),
     # a reference, not a rule: no validation at all
     "fixed at the grid's lowest": (rotation_hits, lambda s: 0),
     "auc, ties high": (auc_terms, lambda s: _argmax_high(s.mean(axis=1))),
@@ -193,6 +195,11 @@ def replay_model(
             c: {
                 "regret": float(np.mean(regrets[c])),
                 "regret_sd": float(np.std(regrets[c])),
+                # the bad draws, which the harm of a fine-tune's row comes from
+                "regret_over_2": float(np.mean(np.array(regrets[c]) > 2)),
+                "regret_over_3": float(np.mean(np.array(regrets[c]) > 3)),
+                "regret_p95": float(np.percentile(regrets[c], 95)),
+                "regret_max": float(np.max(regrets[c])),
                 "chosen": {
                     str(scored[t]): float(np.mean(np.array(chosen[c]) == t))
                     for t in sorted(set(chosen[c]))
@@ -262,6 +269,25 @@ def replay(args: argparse.Namespace) -> int:
             lines.append(
                 f"| {n_obj} obj x {k}+{k} ({2 * n_obj * k} pairs) | {combo} | {cells} "
                 f"| **{np.mean(vals):.2f}** |"
+            )
+    lines += [
+        "",
+        "The bad draws, over all the models above: the share of draws whose regret exceeds 2 and "
+        "3 points, the 95th percentile (the worst model's) and the worst draw (points):",
+        "",
+        "| stand-in validation | grid / rule | mean regret | > 2 points | > 3 points | p95 "
+        "| worst |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for n_obj, k in args.configs:
+        cfg = f"{n_obj}x{k}"
+        for combo in next(iter(per_model.values()))[cfg]:
+            r = [m[cfg][combo] for m in per_model.values()]
+            lines.append(
+                f"| {n_obj} obj x {k}+{k} | {combo} | {np.mean([x['regret'] for x in r]):.2f} "
+                f"| {100 * np.mean([x['regret_over_2'] for x in r]):.1f} % "
+                f"| {100 * np.mean([x['regret_over_3'] for x in r]):.1f} % "
+                f"| {max(x['regret_p95'] for x in r):.2f} | {max(x['regret_max'] for x in r):.2f} |"
             )
     table = "\n".join(lines)
     print(table)

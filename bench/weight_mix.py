@@ -6,11 +6,11 @@ base's (:func:`adapt.training.optim.interpolate_weights`, ``W`` on the fine-tune
 threshold of the grid on the tuning objects' pairs. This script compares each scored model with
 its zero-shot base (``<matcher>-n0``) on the same pairs, as the pipeline would score it: the
 threshold is picked by the operating-point rule (:func:`adapt.evaluation.operating_point.
-lowest_within_one_se`) on a stand-in validation set of ``V`` tuning objects x ``K`` + ``K``
-pairs, separately for the model and the base, and both are scored on the other tuning objects;
-the gains are averaged over ``--draws`` draws. The SEs are those of the paired gain at the picks
-made on all the tuning pairs: over pairs (as the sweep's table) and over objects (a gain that
-holds for some objects only has a large one).
+lowest_within_se`, at ``--threshold-se``) on a stand-in validation set of ``V`` tuning
+objects x ``K`` + ``K`` pairs, separately for the model and the base, and both are scored on
+the other tuning objects; the gains are averaged over ``--draws`` draws. The SEs are those of the
+paired gain at the picks made on all the tuning pairs: over pairs (as the sweep's table) and
+over objects (a gain that holds for some objects only has a large one).
 
     .venv/bin/python bench/weight_mix.py --scores docs/results/operating_point/scores \\
         --scores docs/results/weight_mix/scores --out docs/results/weight_mix/tuning.md
@@ -27,7 +27,12 @@ from typing import Any
 import numpy as np
 from threshold_rule import draw_standin, errs
 
-from adapt.evaluation.operating_point import THRESHOLD_GRID, lowest_within_one_se, rotation_hits
+from adapt.evaluation.operating_point import (
+    DEFAULT_SE,
+    THRESHOLD_GRID,
+    lowest_within_se,
+    rotation_hits,
+)
 
 
 def load_hits(path: Path) -> dict[str, Any]:
@@ -50,11 +55,18 @@ def paired_se(diff: np.ndarray, objects: np.ndarray) -> tuple[float, float]:
 
 
 def compare(
-    model: dict[str, Any], base: dict[str, Any], n_obj: int, k: int, draws: int, seed: int
+    model: dict[str, Any],
+    base: dict[str, Any],
+    n_obj: int,
+    k: int,
+    draws: int,
+    seed: int,
+    n_se: float = DEFAULT_SE,
 ) -> dict[str, dict[str, float]]:
     """Gain of ``model`` over ``base`` per subset and over all pairs (points of mean rot
     acc@5/10/20): ``replay`` = mean over stand-in validation draws, ``all`` = at the picks on
-    all pairs, with its SEs over pairs and over objects."""
+    all pairs, with its SEs over pairs and over objects; thresholds picked by the rule at
+    ``n_se`` standard errors."""
     objects, subsets = model["objects"], model["subsets"]
     if not (np.array_equal(objects, base["objects"]) and np.array_equal(subsets, base["subsets"])):
         raise SystemExit("the two score files hold different pairs; score them with one --split")
@@ -65,12 +77,12 @@ def compare(
     for _ in range(draws):
         drawn, idx = draw_standin(rng, objects, subsets, n_obj, k)
         held = ~np.isin(objects, drawn)
-        tm = lowest_within_one_se(model["hits"][:, idx])
-        tb = lowest_within_one_se(base["hits"][:, idx])
+        tm = lowest_within_se(model["hits"][:, idx], n_se)
+        tb = lowest_within_se(base["hits"][:, idx], n_se)
         for s, m in masks.items():
             sel = held & m
             replay[s].append(100 * (model["hits"][tm, sel].mean() - base["hits"][tb, sel].mean()))
-    tm, tb = lowest_within_one_se(model["hits"]), lowest_within_one_se(base["hits"])
+    tm, tb = lowest_within_se(model["hits"], n_se), lowest_within_se(base["hits"], n_se)
     out = {}
     for s, m in masks.items():
         diff = 100 * (model["hits"][tm, m] - base["hits"][tb, m])
@@ -97,6 +109,13 @@ def main() -> int:
     ap.add_argument("--val", default="4x8", help="stand-in validation: objects x pairs")
     ap.add_argument("--draws", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--threshold-se",
+        type=float,
+        default=DEFAULT_SE,
+        help="the operating-point rule's standard errors (1: the rule of sweeps v5 / v6 and of "
+        "docs/results/weight_mix.md)",
+    )
     ap.add_argument("--out", help="write the table (markdown) and a JSON beside it")
     args = ap.parse_args()
     n_obj, k = (int(v) for v in args.val.split("x"))
@@ -108,7 +127,9 @@ def main() -> int:
         base_path = files.get(f"{matcher}-n0")
         if base_path is None:
             continue
-        res = compare(load_hits(p), load_hits(base_path), n_obj, k, args.draws, args.seed)
+        res = compare(
+            load_hits(p), load_hits(base_path), n_obj, k, args.draws, args.seed, args.threshold_se
+        )
         payload[p.stem] = res
         cells = " | ".join(
             f"{r['replay']:+.1f} ({r['all']:+.1f} ± {r['se_pairs']:.1f} / {r['se_objects']:.1f})"
@@ -137,7 +158,9 @@ def main() -> int:
         full = files.get(p.stem.split("-mix")[0])
         if full is None:
             continue
-        res = compare(load_hits(p), load_hits(full), n_obj, k, args.draws, args.seed)
+        res = compare(
+            load_hits(p), load_hits(full), n_obj, k, args.draws, args.seed, args.threshold_se
+        )
         payload[f"{p.stem} vs {full.stem}"] = res
         cells = " | ".join(
             f"{r['replay']:+.1f} ({r['all']:+.1f} ± {r['se_pairs']:.1f} / {r['se_objects']:.1f})"

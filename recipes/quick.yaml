@@ -85,3 +85,9 @@ eval:
   # dropped, while at their own thresholds its step-400/600 checkpoints gain +6.2 +- 1.4 /
   # +7.9 +- 1.5 points (mean rot acc@5/10/20) over the base.
   val_threshold: grid
+  # The operating-point rule: the lowest grid threshold whose mean rot acc@5/10/20 on the
+  # validation pairs is within this many paired SE of the best one's. Chosen on the 21 tuning
+  # objects (bench/threshold_rule.py, docs/results/operating_point.md): at 2 a stand-in
+  # validation set of 4 objects x 8 + 8 pairs cost more than 2 points in 2.5 % of the draws,
+  # at 1 in 6.8 % (the worst 4.1 against 8.9 points). Sweeps v5 and v6 ran at 1.
+  threshold_se: 2

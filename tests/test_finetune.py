@@ -262,7 +262,12 @@ def test_operating_point_is_chosen_on_validation_and_used_by_eval(finished):
     grid score is what the model gets when run at that threshold the ordinary way, and `adapt
     eval` scores the checkpoint at it unless eval.match_threshold fixes another."""
     from adapt.evaluation.evaluate import THRESHOLDS, evaluate_pairs, matcher_fn
-    from adapt.evaluation.operating_point import RULE, grid_results, lowest_within_one_se, pair_hits
+    from adapt.evaluation.operating_point import (
+        grid_results,
+        lowest_within_se,
+        pair_hits,
+        rule_text,
+    )
     from adapt.evaluation.pose import PoseEstimator
     from adapt.evaluation.run import load_eval_model, model_protocol
 
@@ -275,8 +280,9 @@ def test_operating_point_is_chosen_on_validation_and_used_by_eval(finished):
     estimator = PoseEstimator(job.conf["eval"]["pose"])
     per_threshold = grid_results(job.model, job.val_pairs, job.device, estimator)
     hits = np.stack([pair_hits(per_threshold[t].pairs) for t in op["grid"]])
-    assert op["rule"] == RULE
-    assert op["match_threshold"] == op["grid"][lowest_within_one_se(hits)]
+    n_se = job.conf["eval"]["threshold_se"]
+    assert op["rule"] == rule_text(n_se)
+    assert op["match_threshold"] == op["grid"][lowest_within_se(hits, n_se)]
     np.testing.assert_allclose(
         100 * hits.mean(axis=1), [op["acc_mean"][str(t)] for t in op["grid"]]
     )

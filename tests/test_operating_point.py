@@ -8,10 +8,12 @@ import numpy as np
 import pytest
 
 from adapt.evaluation.operating_point import (
+    RULE,
     THRESHOLD_GRID,
-    lowest_within_one_se,
+    lowest_within_se,
     pair_hits,
     rotation_hits,
+    rule_text,
 )
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
@@ -24,15 +26,16 @@ def test_hits_count_failures_as_misses():
     np.testing.assert_allclose(rotation_hits(np.array([np.nan, 7.0])), [0.0, 2 / 3])
 
 
-def test_the_lowest_threshold_within_one_paired_se_of_the_best_is_kept():
+def test_the_lowest_threshold_within_n_paired_se_of_the_best_is_kept():
     rng = np.random.default_rng(0)
     base = rng.integers(0, 2, size=200).astype(float)
     noisy = base.copy()
     noisy[:3] = 1 - noisy[:3]  # threshold 0 differs from 1 on 3 of 200 pairs
     best = np.ones(200)
     hits = np.stack([noisy, base, best, base])
-    # threshold 2 is far ahead of 0 and 1 (about half the pairs): it is kept
-    assert lowest_within_one_se(hits) == 2
+    # threshold 2 is far ahead of 0 and 1 (about half the pairs): it is kept at any n
+    assert lowest_within_se(hits, 1) == 2
+    assert lowest_within_se(hits, 2) == 2
     # 1 trails 2 by one pair net (2 pairs lost, 1 won: less than the SE of the difference),
     # so 1 is kept; 0 trails by 20 pairs and is not
     best = np.ones(200)
@@ -40,10 +43,35 @@ def test_the_lowest_threshold_within_one_paired_se_of_the_best_is_kept():
     close = np.ones(200)
     close[:2] = 0.0
     hits = np.stack([np.concatenate([np.zeros(20), np.ones(180)]), close, best])
-    assert lowest_within_one_se(hits) == 1
+    assert lowest_within_se(hits, 1) == 1
     # a single pair has no SE: the best value, the lowest of a tie
-    assert lowest_within_one_se(np.array([[0.0], [1.0], [1.0]])) == 1
-    assert lowest_within_one_se(np.array([[1.0], [1.0]])) == 0
+    assert lowest_within_se(np.array([[0.0], [1.0], [1.0]])) == 1
+    assert lowest_within_se(np.array([[1.0], [1.0]])) == 0
+
+
+def test_two_se_reaches_a_threshold_that_one_se_does_not():
+    """Threshold 0 misses 3 of the best one's 50 hits on 100 pairs: 1.75 paired SE below it,
+    so one SE keeps the best, two (the default) keep 0."""
+    best = np.concatenate([np.ones(50), np.zeros(50)])
+    low = best.copy()
+    low[:3] = 0.0
+    hits = np.stack([low, best])
+    gap = float((best - low).mean() / (np.std(best - low, ddof=1) / np.sqrt(100)))
+    assert 1.7 < gap < 1.8
+    assert lowest_within_se(hits, 1) == 1
+    assert lowest_within_se(hits, 2) == 0
+    assert lowest_within_se(hits) == 0
+    assert lowest_within_se(hits, gap - 1e-6) == 1 and lowest_within_se(hits, gap + 1e-6) == 0
+
+
+def test_the_rule_text_names_its_standard_errors():
+    # the text of the cards of sweeps v5 / v6, so that their thresholds read as one-SE choices
+    assert rule_text(1) == (
+        "lowest grid threshold whose mean rot acc@5/10/20 on the validation pairs is within one "
+        "paired SE of the best threshold's"
+    )
+    assert RULE == rule_text(2) and "within two paired SE" in RULE
+    assert "within 1.5 paired SE" in rule_text(1.5)
 
 
 def test_the_grid_is_increasing():
@@ -70,13 +98,14 @@ def test_replay_scores_the_rules_against_the_held_out_best_of_all_scored_thresho
     cfg = out["2x4"]
     # identical objects: every rule on the full grid but the smoothed ones finds 0.1 (no
     # regret); smoothing with the edge neighbours prefers 0.01 here ((50+50+75)/3 > 50)
-    # (as does the fixed reference, which looks at no validation pair)
+    # (as does the fixed reference, which looks at no validation pair); on 16 validation
+    # pairs 0.01 trails 0.1 by 4 pairs, 2.2 paired SE: within 3 SE, not within 2
     for name in RULES:
-        lowest = "smoothed" in name or "fixed" in name
+        lowest = "smoothed" in name or "fixed" in name or "3 SE" in name
         assert cfg[f"all / {name}"]["regret"] == pytest.approx(25.0 if lowest else 0.0)
         assert cfg[f"all / {name}"]["chosen"] == {"0.01" if lowest else "0.1": 1.0}
     # ... and a grid without it pays its distance to the best scored threshold
-    assert cfg["high / acc, ties high (current)"]["regret"] == pytest.approx(50.0)
+    assert cfg["high / acc, ties high (to session 9)"]["regret"] == pytest.approx(50.0)
 
 
 def test_model_names_of_bases_and_fine_tune_folders(tmp_path):
@@ -99,7 +128,7 @@ def test_weight_mix_compares_each_model_with_its_base_at_their_own_operating_poi
     subsets = np.array(([["easy"] * 4 + ["hard"] * 4]) * 6).ravel()
     base = {"hits": hits([0.5, 0.4, 0.3, 0.2, 0.1, 0.0]), "objects": objects, "subsets": subsets}
     model = {"hits": hits([0.2, 0.7, 0.3, 0.2, 0.1, 0.0]), "objects": objects, "subsets": subsets}
-    # lowest within one SE of the best: the base at 0.01 (50 %), the model at 0.02 (70 %)
+    # the rule (identical pairs: no SE): the base at 0.01 (50 %), the model at 0.02 (70 %)
     out = compare(model, base, 2, 4, 10, 0)
     for s in ("all", "easy", "hard"):
         assert out[s]["replay"] == pytest.approx(20.0)

@@ -18,6 +18,7 @@ from adapt.evaluation.evaluate import THRESHOLDS
 from adapt.evaluation.metrics import paired_difference
 from adapt.evaluation.run import build_eval_config, dump_json, restore_pairs, summarise
 from adapt.sweep import SweepError, split_objects
+from synth.config import ConfigError
 
 TINY = [
     "data.val_instances=1", "data.pairs.easy=1", "data.pairs.hard=1",
@@ -425,6 +426,26 @@ def test_runs_from_before_a_recipe_key_keep_their_identity():
     assert recipe_identity(ft) != recipe_identity(old)
 
 
+def test_the_threshold_rule_is_part_of_a_fine_tune():
+    """eval.threshold_se picks each validated checkpoint's score, so the kept ``best``: a run
+    at another value is another fine-tune; a card from before the key (one SE) is the run of
+    eval.threshold_se=1."""
+    from adapt.sweep import finetune_conf, recipe_identity
+
+    conf = build_eval_config("quick", [])
+    assert conf["eval"]["threshold_se"] == 2
+    split = split_objects([f"obj{i:02d}" for i in range(20)], conf)
+    ft = finetune_conf(conf, "lightglue", 3, split)
+    assert ft["eval"]["threshold_se"] == 2
+    old = json.loads(json.dumps(ft))
+    del old["eval"]["threshold_se"]
+    assert recipe_identity(ft) != recipe_identity(old)
+    one = finetune_conf(build_eval_config("quick", ["eval.threshold_se=1"]), "lightglue", 3, split)
+    assert recipe_identity(one) == recipe_identity(old)
+    with pytest.raises(ConfigError, match="threshold_se"):
+        build_eval_config("quick", ["eval.threshold_se=-1"])
+
+
 def test_the_exclusion_guard_does_not_split_one_fine_tune_in_two(tmp_path):
     """A sweep of sweep.instances=[0,10] leaves more tuning objects than one up to 30, so the
     fine-tune's exclude_ids differ; with the same training objects it is the same fine-tune,
@@ -489,7 +510,7 @@ def test_a_threshold_chosen_by_another_rule_or_on_other_pairs_is_re_chosen(tmp_p
     """The operating point is not part of a fine-tune's identity (data.threshold_pairs may
     change without retraining), so a card whose threshold was chosen on other pairs or by
     another rule is resumed, which re-chooses it."""
-    from adapt.evaluation.operating_point import RULE
+    from adapt.evaluation.operating_point import RULE, rule_text
     from adapt.sweep import recipe_identity, run_state
 
     ft, folder = _started_fine_tune(tmp_path, "lightglue")
@@ -506,6 +527,9 @@ def test_a_threshold_chosen_by_another_rule_or_on_other_pairs_is_re_chosen(tmp_p
     (folder / "card.json").write_text(dump_json(card))
     assert run_state(folder, more) == "finished"
     card["operating_point"]["rule"] = "an older rule"
+    (folder / "card.json").write_text(dump_json(card))
+    assert run_state(folder, more) == "partial"
+    card["operating_point"]["rule"] = rule_text(1)  # the rule of another eval.threshold_se
     (folder / "card.json").write_text(dump_json(card))
     assert run_state(folder, more) == "partial"
 

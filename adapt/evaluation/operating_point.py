@@ -4,9 +4,10 @@ A matcher's match-score threshold trades precision for recall, and the best valu
 model is fine-tuned (its scores sharpen or soften): LightGlue's own 0.1 is 12-14 points of pose
 accuracy below 0.02 on YCB tuning objects. So every checkpoint carries the threshold chosen on
 its own validation objects, by one written rule (:func:`choose_match_threshold`): the lowest
-value of :data:`THRESHOLD_GRID` whose mean rotation accuracy over @5/10/20 deg is within one
-paired standard error of the best value's. A zero-shot model is given its threshold by the same
-rule on the same validation objects, so the two rows of a gain differ only in the weights.
+value of :data:`THRESHOLD_GRID` whose mean rotation accuracy over @5/10/20 deg is within two
+paired standard errors (``eval.threshold_se``) of the best value's. A zero-shot model is given
+its threshold by the same rule on the same validation objects, so the two rows of a gain differ
+only in the weights.
 
 Why not simply the best value: on 64 validation pairs the grid's scores differ by less than
 their noise, and the costs are not symmetric. Below its best threshold a matcher keeps more
@@ -18,6 +19,13 @@ the one-SE rule 0.64; doubling the validation pairs took the plain best value on
 extending the grid down to 0.005 did not help the one-SE rule (0.66). The rule mostly lands on
 the grid's lowest value there (a fixed 0.01 lost 0.52), but it still looks at the validation
 pairs, so a model whose scores sit elsewhere is not held at 0.01.
+
+Why two standard errors, not one (session 15): replayed the same way on all twelve models of
+that sweep, one SE lost 0.79 points on average and two 0.70, and the bad draws are what differ:
+a loss of more than 2 points in 6.8 % of the draws at one SE and 2.5 % at two, more than 3 points
+in 1.3 % and 0.1 %, the worst 8.9 and 4.1 points. One SE lets a single grid value that happens
+to stand a few points above its neighbours on 64 pairs win (SuperGlue 10 of sweep v6 ran at 0.1
+and lost 81 test pairs' poses).
 docs/results/operating_point.md has the tables.
 
 The matcher runs once per pair, at threshold 0; a higher threshold keeps the mutual matches
@@ -39,11 +47,25 @@ from adapt.evaluation.pose import PoseEstimator
 #: Match-score thresholds tried (probabilities of the mutual match).
 THRESHOLD_GRID: tuple[float, ...] = (0.01, 0.02, 0.05, 0.1, 0.2, 0.3)
 
-#: The rule, as written into cards and protocols (a card chosen by another rule is re-chosen).
-RULE = (
-    "lowest grid threshold whose mean rot acc@5/10/20 on the validation pairs is within one "
-    "paired SE of the best threshold's"
-)
+#: Paired standard errors below the best grid value that the rule accepts (``eval.threshold_se``).
+#: 2 since session 15; sweeps v5 and v6 ran at 1 (docs/results/operating_point.md).
+DEFAULT_SE = 2.0
+
+_SE_WORDS = {1.0: "one", 2.0: "two", 3.0: "three"}
+
+
+def rule_text(n_se: float = DEFAULT_SE) -> str:
+    """The rule at ``n_se`` standard errors, as written into cards and protocols (a card whose
+    text differs was chosen by another rule). ``rule_text(1)`` is the text of sweeps v5 / v6."""
+    n = _SE_WORDS.get(float(n_se), f"{float(n_se):g}")
+    return (
+        f"lowest grid threshold whose mean rot acc@5/10/20 on the validation pairs is within {n} "
+        "paired SE of the best threshold's"
+    )
+
+
+#: The rule at :data:`DEFAULT_SE`.
+RULE = rule_text(DEFAULT_SE)
 
 
 def rotation_hits(rot_err: np.ndarray) -> np.ndarray:
@@ -60,17 +82,17 @@ def pair_hits(rows: list[dict[str, Any]]) -> np.ndarray:
     )
 
 
-def lowest_within_one_se(hits: np.ndarray) -> int:
-    """The rule of :data:`RULE` on ``G x P`` per-pair scores (grid thresholds in increasing
+def lowest_within_se(hits: np.ndarray, n_se: float = DEFAULT_SE) -> int:
+    """The rule of :func:`rule_text` on ``G x P`` per-pair scores (grid thresholds in increasing
     order x validation pairs): the index of the lowest threshold whose mean score is at most
-    one paired standard error below the best one's (the best one itself if none is)."""
+    ``n_se`` paired standard errors below the best one's (the best one itself if none is)."""
     means = hits.mean(axis=1)
     best = int(np.argmax(means))
     n = hits.shape[1]
     for t in range(best):
         d = hits[best] - hits[t]
         se = float(d.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0
-        if means[best] - means[t] <= se:
+        if means[best] - means[t] <= n_se * se:
             return t
     return best
 
@@ -138,8 +160,10 @@ def choose_match_threshold(
     device: torch.device,
     estimator: PoseEstimator,
     grid: tuple[float, ...] = THRESHOLD_GRID,
+    n_se: float = DEFAULT_SE,
 ) -> dict[str, Any]:
-    """The threshold of ``grid`` that :data:`RULE` picks on ``pairs`` (see the module docstring).
+    """The threshold of ``grid`` that :func:`rule_text` at ``n_se`` picks on ``pairs`` (see the
+    module docstring).
 
     Args:
         model: a learned matcher with ``set_filter_threshold`` and ``matching_scores0`` output.
@@ -147,6 +171,7 @@ def choose_match_threshold(
         device: where the model runs.
         estimator: the pose estimator of the evaluation.
         grid: thresholds to try.
+        n_se: paired standard errors below the best value that the rule accepts.
 
     Returns:
         ``{"match_threshold", "rule", "grid", "acc_mean": {threshold: value}, "pairs",
@@ -154,16 +179,17 @@ def choose_match_threshold(
         threshold); ``match_threshold`` is None when there are no pairs.
     """
     if len(pairs) == 0:
-        return {"match_threshold": None, "rule": RULE, "grid": list(grid), "acc_mean": {},
-                "pairs": 0, "summary": {}}  # fmt: skip
+        return {"match_threshold": None, "rule": rule_text(n_se), "grid": list(grid),
+                "acc_mean": {}, "pairs": 0, "summary": {}}  # fmt: skip
     results = grid_results(model, pairs, device, estimator, grid)
     summaries = {th: r.summary() for th, r in results.items()}
     means = {th: float(np.mean([s[f"acc@{t}"] for t in THRESHOLDS])) for th, s in summaries.items()}
     order = sorted(grid)
-    best = order[lowest_within_one_se(np.stack([pair_hits(results[t].pairs) for t in order]))]
+    hits = np.stack([pair_hits(results[t].pairs) for t in order])
+    best = order[lowest_within_se(hits, n_se)]
     return {
         "match_threshold": float(best),
-        "rule": RULE,
+        "rule": rule_text(n_se),
         "grid": [float(t) for t in grid],
         "acc_mean": {str(t): v for t, v in means.items()},
         "pairs": len(pairs),

@@ -416,8 +416,9 @@ def validate_threshold(
     pairs.precompute(progress, desc=f"features (validation, {model.name})")
     device = resolve_device(conf["eval"]["device"])
     chosen = choose_match_threshold(
-        model.module, pairs, device, PoseEstimator(conf["eval"]["pose"])
-    )
+        model.module, pairs, device, PoseEstimator(conf["eval"]["pose"]),
+        n_se=conf["eval"]["threshold_se"],
+    )  # fmt: skip
     chosen["val_objects"] = sorted(r.mesh_id for r in val_objects)
     chosen["pairs_per_object"] = wanted
     model.set_validated_threshold(chosen)
