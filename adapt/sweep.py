@@ -79,6 +79,8 @@ RUN_IRRELEVANT = (
     ("train", "progress"),
     ("train", "device"),
     ("train", "log_every"),
+    # which weights stay on disk, not which are trained or kept as best
+    ("train", "keep_validated"),
 )
 
 

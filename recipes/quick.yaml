@@ -63,6 +63,9 @@ train:
   # strict rule kept step 200 (44.8 vs 43.2 at 400/600); step 600 was better on 420 tuning-object
   # pairs by +2.9 points (SE 1.3) with 9 failures instead of 48.
   best_tolerance: 2.0
+  # Keep the weights of every validated step (about 50 MB each for OmniGlue / SuperGlue), so
+  # that a change of the validation rule can choose among them without training again.
+  keep_validated: true
   log_every: 10
   num_workers: 2
   seed: 0

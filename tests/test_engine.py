@@ -507,6 +507,42 @@ def test_starting_weights_stay_best_unless_beaten(tmp_path):
     assert_same(weights(tmp_path / "help" / "best.safetensors"), snaps[2])
 
 
+def test_keep_validated_keeps_the_weights_of_every_validated_step_across_a_resume(tmp_path):
+    """train.keep_validated: the weights of each validated step (the start included) stay in
+    checkpoints/ and in the pointer's ``validated``, through pruning and a resume; without it
+    only last, best and the fallback remain."""
+    snaps = {}
+
+    def validate(model):
+        snaps[len(snaps)] = {k: v.clone() for k, v in model.state_dict().items()}
+        return {"score": float(len(snaps))}
+
+    kw = dict(val_every=2, best_metric="score", best_mode="min", validate_at_start=True)
+    make(tmp_path, validate=validate, steps=4, keep_validated=True, **kw).fit()
+    make(tmp_path, validate=validate, steps=8, keep_validated=True, **kw).fit(resume=True)
+    ptr = ckpt.read_pointer(tmp_path)
+    assert sorted(int(k) for k in ptr["validated"]) == [0, 2, 4, 6, 8]
+    for i, step in enumerate((0, 2, 4, 6, 8)):
+        assert_same(weights(tmp_path / ptr["validated"][str(step)]), snaps[i])
+    # best (step 0: the lowest score) is one of them, and nothing else was left behind
+    assert ptr["best"].startswith("checkpoints/best-00000000")
+    files = {p.relative_to(tmp_path).as_posix() for p in (tmp_path / "checkpoints").iterdir()}
+    named = {
+        ptr["last"],
+        ptr["state"],
+        ptr["best"],
+        *ptr["previous"].values(),
+        *ptr["validated"].values(),
+    }
+    assert files == {f for f in named if isinstance(f, str) and f.startswith("checkpoints/")}
+
+    snaps.clear()
+    make(tmp_path / "off", validate=validate, steps=4, **kw).fit()
+    ptr = ckpt.read_pointer(tmp_path / "off")
+    assert "validated" not in ptr
+    assert not list((tmp_path / "off" / "checkpoints").glob("validated-*"))
+
+
 def test_best_tolerance_keeps_the_later_checkpoint_within_noise(tmp_path):
     def run(folder, values, **kw):
         scores = iter(values)

@@ -7,6 +7,8 @@ Layout of a training folder (``out_dir``)::
         last-00000200-<tag>.safetensors    model state_dict at step 200
         state-00000200-<tag>.pt            trainer state at step 200 (see below)
         best-00000150-<tag>.safetensors    model state_dict at the best validation so far
+        validated-00000200-<tag>.safetensors   with train.keep_validated: the weights of every
+                                           validated step (the pointer's ``validated``)
     last.safetensors                 = the pointer's ``last``  (hard link, or copy)
     best.safetensors                 = the pointer's ``best``
     trainer_state.pt                 = the pointer's ``state``
@@ -204,12 +206,16 @@ def save_checkpoint(
     trainer_state: dict,
     best_improved: bool,
     extra: dict | None = None,
+    keep_validated: bool = False,
 ) -> dict:
     """Write one complete checkpoint at ``step`` and commit it by replacing the pointer.
 
     ``best_improved``: the weights of this step become ``best`` too (a hard link of ``last``);
     otherwise ``best`` stays the previous checkpoint's. ``extra`` is merged into the pointer
-    (e.g. best metric and value). Returns the new pointer.
+    (e.g. best metric and value). ``keep_validated``: these weights were validated and are
+    kept for good (``validated-<step>-<tag>``, listed in the pointer's ``validated``
+    ``{step: file}``), so that another validation rule can choose among all of them later
+    without training again. Returns the new pointer.
     """
     out_dir = Path(out_dir)
     ck = out_dir / SUBDIR
@@ -219,9 +225,12 @@ def save_checkpoint(
 
     last = ck / f"last-{stem}.safetensors"
     state = ck / f"state-{stem}.pt"
+    kept = ck / f"validated-{stem}.safetensors"
     try:
         ck.mkdir(parents=True, exist_ok=True)
         save_weights(last, model_state, {"step": step, "format": "pt"}, sync_dir=False)
+        if keep_validated:
+            _link_or_copy(last, kept, sync_dir=False)
         if best_improved:
             best: Path | None = ck / f"best-{stem}.safetensors"
             _link_or_copy(last, best, sync_dir=False)
@@ -232,7 +241,7 @@ def save_checkpoint(
         atomic_torch_save(state, trainer_state, sync_dir=False)
         fsync_dir(ck)
     except (OSError, RuntimeError, SafetensorError) as e:  # torch: "unexpected pos" if full
-        for f in (last, state, ck / f"best-{stem}.safetensors"):
+        for f in (last, state, kept, ck / f"best-{stem}.safetensors"):
             f.unlink(missing_ok=True)
         free = shutil.disk_usage(out_dir).free / 2**20 if out_dir.is_dir() else float("nan")
         kept = f"the checkpoint of step {prev['step']} is intact" if prev else "none was kept"
@@ -249,6 +258,11 @@ def save_checkpoint(
         "best": best.relative_to(out_dir).as_posix() if best is not None else None,
         **(extra or {}),
     }
+    validated = dict((prev or {}).get("validated") or {})
+    if keep_validated:
+        validated[str(int(step))] = kept.relative_to(out_dir).as_posix()
+    if validated:
+        pointer["validated"] = validated
     if prev is not None:
         # The previous checkpoint stays until this one has been read back by a resume: if
         # this one turns out unreadable, --resume falls back to it.
@@ -293,6 +307,7 @@ def prune(out_dir: str | Path, pointer: dict | None = None) -> None:
     out_dir = Path(out_dir)
     pointer = read_pointer(out_dir) if pointer is None else pointer
     keep = {pointer[k] for k in ("last", "state", "best") if pointer and pointer.get(k)}
+    keep |= set(((pointer or {}).get("validated") or {}).values())
     previous = (pointer or {}).get("previous") or {}
     keep |= {previous[k] for k in ("last", "state") if previous.get(k)}
     ck = out_dir / SUBDIR

@@ -147,6 +147,9 @@ class Trainer:
         "val_every": 200,  # 0 = only at the end
         "log_every": 10,
         "checkpoint_every": 0,  # 0 = at every validation and at the end
+        # keep the weights of every validated step (not only last and best), so that another
+        # validation rule can pick `best` among them later without training again
+        "keep_validated": False,
         "num_workers": 2,
         "seed": 0,
         "max_bad_steps": 5,  # more than this many NaN/inf steps in a row: TrainingError
@@ -184,6 +187,7 @@ class Trainer:
         "best_tolerance": Check("float", low=0),
         "l2sp": Check("float", low=0),
         "progress": Check("bool"),
+        "keep_validated": Check("bool"),
     }
 
     def __init__(
@@ -540,15 +544,16 @@ class Trainer:
         return better
 
     # ------------------------------------------------------------------ checkpoint & card
-    def _checkpoint(self, improved: bool) -> None:
+    def _checkpoint(self, improved: bool, validated: bool = False) -> None:
         t = time.perf_counter()
         rng_all = dist_utils.gather_objects(rng_state(self.device))  # also a barrier
         if self.main:
             state = self.state_dict(rng_all)
             extra = {"best_metric": self.best["metric"], "best_value": self.best["value"],
                      "best_step": self.best["step"]}  # fmt: skip
+            keep = validated and bool(self.conf["keep_validated"])
             ckpt.save_checkpoint(
-                self.out_dir, self.step, self.model.state_dict(), state, improved, extra
+                self.out_dir, self.step, self.model.state_dict(), state, improved, extra, keep
             )
             ckpt.write_card(self.out_dir, self.card_dict())
             if self.tb is not None:
@@ -728,7 +733,7 @@ class Trainer:
                         )
                         row.update({f"val/{k}": v for k, v in val.items()})
                     improved = self._update_best(val, mean_train)
-                    self._checkpoint(improved)
+                    self._checkpoint(improved, validated=val is not None)
                 elif ck_every and s % ck_every == 0:
                     self._checkpoint(False)
 
@@ -763,7 +768,7 @@ class Trainer:
         if math.isfinite(value):
             self.best.update(value=value, step=0, source="validate (start)", top=value)
             self.best["start_value"] = value
-        self._checkpoint(math.isfinite(value))
+        self._checkpoint(math.isfinite(value), validated=True)
         if self.main and metrics is not None:
             metrics.append({"step": 0, "time": 0.0, **{f"val/{k}": v for k, v in val.items()}})
 
