@@ -106,10 +106,15 @@ def mixed_checkpoint_folder(run: Path, weight: float, into: Path) -> Path:
 
 
 def candidates(run: Path) -> dict[str, Path | None]:
-    """``{"base": None, "step N": weights}`` for every checkpoint a fine-tune kept on disk."""
+    """``{"base": None, "step N": weights}`` for every checkpoint a fine-tune kept on disk:
+    the last ones, and with ``train.keep_validated`` every validated step (step 0 is the
+    base)."""
+    steps: dict[int, Path] = {}
+    for pattern in ("last-*.safetensors", "validated-*.safetensors"):
+        for w in sorted((run / "checkpoints").glob(pattern)):
+            steps[int(w.name.split("-")[1])] = w
     out: dict[str, Path | None] = {"base": None}
-    for w in sorted((run / "checkpoints").glob("last-*.safetensors")):
-        out[f"step {int(w.name.split('-')[1])}"] = w
+    out.update({f"step {k}": steps[k] for k in sorted(steps) if k > 0})
     return out
 
 

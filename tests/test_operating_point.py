@@ -243,3 +243,16 @@ def test_grid_scorer_scores_every_threshold_from_one_matching_pass(demo_meshes, 
     # one pass, two thresholds: the stricter one keeps a subset of the matches
     assert all(h["n_matches"] <= lo["n_matches"] for lo, h in zip(low, high))
     assert sum(r["n_matches"] for r in low) > sum(r["n_matches"] for r in high)
+
+
+def test_checkpoint_candidates_are_the_base_and_every_kept_step(tmp_path):
+    from checkpoint_scores import candidates
+
+    ck = tmp_path / "checkpoints"
+    ck.mkdir()
+    for name in ("validated-00000000-aa", "validated-00000200-bb", "last-00000400-cc",
+                 "validated-00000400-cc", "best-00000200-bb", "state-00000400-cc"):  # fmt: skip
+        (ck / f"{name}.safetensors").write_bytes(b"")
+    got = candidates(tmp_path)
+    assert list(got) == ["base", "step 200", "step 400"]
+    assert got["base"] is None and got["step 200"].name.startswith("validated-00000200")
