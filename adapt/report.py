@@ -691,13 +691,22 @@ def table_markdown(results: dict[str, Any]) -> str:
         lines.append(f"| {aspect} | {ours} | {paper} |")
     ft = [m for m in results["models"] if m["finetune"]]
     if ft:
-        lines += ["", "## Fine-tunes", "", "| model | folder | steps | train objects | pairs |"]
-        lines.append("|---|---|---:|---:|---:|")
+        lines += [
+            "",
+            "## Fine-tunes",
+            "",
+            "Validation: each validated step's acc_mean on the validation pairs at the threshold "
+            "the operating-point rule chose for it (in brackets); **bold**: the step kept as "
+            "`best` (step 0: the base).",
+            "",
+            "| model | folder | steps | train objects | pairs | validation |",
+            "|---|---|---:|---:|---:|---|",
+        ]
         for m in ft:
             f = m["finetune"]
             lines.append(
                 f"| {m['key']} | `{f['folder']}` | {f['steps']} | {len(f['train_ids'])} | "
-                f"{_f(f.get('train_pairs'), 0)} |"
+                f"{_f(f.get('train_pairs'), 0)} | {_validation_cell(f)} |"
             )
     files = results.get("viz", {}).get("files", {})
     lines += ["", "## Pictures", ""]
@@ -714,6 +723,21 @@ def table_markdown(results: dict[str, Any]) -> str:
     lines += ["", f"Seeds: {seeds}; every number and the full config are in results.json and "
               "results.csv.", ""]  # fmt: skip
     return "\n".join(lines)
+
+
+def _validation_cell(finetune: dict[str, Any]) -> str:
+    """``0: 41.1 (0.01) · **400: 42.2 (0.01)** · 600: 40.6 (0.01)`` of a fine-tune entry
+    (results written before its ``validation`` list: the kept step only)."""
+    kept = (finetune.get("best") or {}).get("step")
+    rows = finetune.get("validation") or []
+    if not rows:
+        return "" if kept is None else f"kept step {kept}"
+    cells = []
+    for v in rows:
+        th = "" if v.get("threshold") is None else f" ({v['threshold']:g})"
+        text = f"{v['step']}: {_f(v.get('acc_mean'), 1)}{th}"
+        cells.append(f"**{text}**" if v["step"] == kept else text)
+    return " · ".join(cells)
 
 
 def _adaptation_lines(results: dict[str, Any]) -> list[str]:

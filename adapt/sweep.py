@@ -59,6 +59,7 @@ from adapt.evaluation.run import (
     write_json,
 )
 from adapt.recipe import eval_schema, finetune_part, recipe_schema, retarget
+from adapt.training.metrics_log import validation_history
 from synth.config import merge
 from synth.gt import KeypointLabeler
 from synth.outputs import check_output_dir
@@ -692,6 +693,11 @@ def run_sweep(
                 "val_ids": card["instances"]["val"],
                 "train_pairs": (card.get("pairs") or {}).get("train"),
                 "elapsed_s": (card.get("time") or {}).get("elapsed_s"),
+                # what `best` was chosen from: each validated step's score and threshold
+                "validation": [
+                    {k: v.get(k) for k in ("step", "acc_mean", "threshold")}
+                    for v in validation_history(folder)
+                ],
                 **status,
             }
             spec = str(folder)

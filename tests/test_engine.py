@@ -701,3 +701,17 @@ def test_interpolate_weights_mixes_floats_and_keeps_the_rest_from_the_fine_tune(
         interpolate_weights({"w": start["w"]}, tuned, 0.5)
     with pytest.raises(ValueError, match="shape: w"):
         interpolate_weights({"w": torch.zeros(3), "n": start["n"]}, tuned, 0.5)
+
+
+def test_validation_history_reads_each_validated_step_once(tmp_path):
+    from adapt.training.metrics_log import validation_history
+
+    assert validation_history(tmp_path) == []
+    rows = [{"step": 0, "val/acc": 1.0}, {"step": 5, "loss": 2.0}, {"step": 10, "val/acc": 2.0},
+            {"step": 10, "val/acc": 3.0, "val/threshold": 0.1}]  # fmt: skip
+    text = "".join(json.dumps(r) + "\n" for r in rows) + '{"step": 20, "val/a'  # cut by a kill
+    (tmp_path / "metrics.jsonl").write_text(text)
+    assert validation_history(tmp_path) == [
+        {"step": 0, "acc": 1.0},
+        {"step": 10, "acc": 3.0, "threshold": 0.1},
+    ]

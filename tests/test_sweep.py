@@ -104,6 +104,26 @@ def test_report_is_well_formed(swept):
     assert "| Category | Model |" in cats and "LightGlue (ours)" in cats
 
 
+def test_report_shows_what_each_fine_tune_kept(swept):
+    """The Fine-tunes table lists every validated step's score and threshold, the kept one in
+    bold, as the run's metrics.jsonl and card have them."""
+    from adapt.training.metrics_log import validation_history
+
+    _, out, _ = swept
+    results = json.loads((out / "results.json").read_text())
+    (ft,) = [m["finetune"] for m in results["models"] if m["finetune"]]
+    history = validation_history(out / ft["folder"])
+    assert [v["step"] for v in ft["validation"]] == [v["step"] for v in history]
+    assert history[0]["step"] == 0 and history[-1]["step"] == ft["steps"]
+    (row,) = _markdown_table((out / "table.md").read_text(), "| model | folder |")[1:]
+    cells = row[-1].split(" · ")
+    assert len(cells) == len(history)
+    kept = ft["best"]["step"]
+    for v, cell in zip(history, cells):
+        text = f"{v['step']}: {v['acc_mean']:.1f} ({v['threshold']:g})"
+        assert cell == (f"**{text}**" if v["step"] == kept else text)
+
+
 def test_report_cells_are_the_per_pair_outcomes(swept):
     """Every accuracy, gain and SE of table.md, recomputed from the per-pair rows."""
     _, out, _ = swept

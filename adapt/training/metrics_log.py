@@ -71,6 +71,25 @@ class MetricsLog:
                 csv.DictWriter(f, fieldnames=self.columns, restval="").writerow(row)
 
 
+def validation_history(out_dir: str | Path) -> list[dict[str, Any]]:
+    """The validations of a run folder's ``metrics.jsonl``, in step order: one
+    ``{"step": s, <metric>: value, ...}`` per validated step (the ``val/`` prefix dropped; the
+    last row of a step wins). Empty without the file."""
+    path = Path(out_dir) / "metrics.jsonl"
+    if not path.is_file():
+        return []
+    by_step: dict[int, dict[str, Any]] = {}
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:  # a line cut by a kill
+            continue
+        val = {k[4:]: v for k, v in row.items() if k.startswith("val/")}
+        if val and "step" in row:
+            by_step[int(row["step"])] = {"step": int(row["step"]), **val}
+    return [by_step[s] for s in sorted(by_step)]
+
+
 def open_tensorboard(out_dir: Path, purge_step: int | None) -> Any:
     """A SummaryWriter on ``out_dir/tensorboard`` (events after ``purge_step`` dropped), or None."""
     try:
