@@ -191,15 +191,16 @@ def replay_model(
                 t = rows[RULES[name][1](scores[name][rows][:, idx])]
                 regrets[c].append(float(held.max() - held[t]))
                 chosen[c].append(t)
+        reg = {c: np.array(v) for c, v in regrets.items()}
         out[f"{n_obj}x{k}"] = {
             c: {
-                "regret": float(np.mean(regrets[c])),
-                "regret_sd": float(np.std(regrets[c])),
+                "regret": float(reg[c].mean()),
+                "regret_sd": float(reg[c].std()),
                 # the bad draws, which the harm of a fine-tune's row comes from
-                "regret_over_2": float(np.mean(np.array(regrets[c]) > 2)),
-                "regret_over_3": float(np.mean(np.array(regrets[c]) > 3)),
-                "regret_p95": float(np.percentile(regrets[c], 95)),
-                "regret_max": float(np.max(regrets[c])),
+                "regret_over_2": float(np.mean(reg[c] > 2)),
+                "regret_over_3": float(np.mean(reg[c] > 3)),
+                "regret_p95": float(np.percentile(reg[c], 95)),
+                "regret_max": float(reg[c].max()),
                 "chosen": {
                     str(scored[t]): float(np.mean(np.array(chosen[c]) == t))
                     for t in sorted(set(chosen[c]))

@@ -225,12 +225,12 @@ def save_checkpoint(
 
     last = ck / f"last-{stem}.safetensors"
     state = ck / f"state-{stem}.pt"
-    kept = ck / f"validated-{stem}.safetensors"
+    validated_file = ck / f"validated-{stem}.safetensors"
     try:
         ck.mkdir(parents=True, exist_ok=True)
         save_weights(last, model_state, {"step": step, "format": "pt"}, sync_dir=False)
         if keep_validated:
-            _link_or_copy(last, kept, sync_dir=False)
+            _link_or_copy(last, validated_file, sync_dir=False)
         if best_improved:
             best: Path | None = ck / f"best-{stem}.safetensors"
             _link_or_copy(last, best, sync_dir=False)
@@ -241,7 +241,7 @@ def save_checkpoint(
         atomic_torch_save(state, trainer_state, sync_dir=False)
         fsync_dir(ck)
     except (OSError, RuntimeError, SafetensorError) as e:  # torch: "unexpected pos" if full
-        for f in (last, state, kept, ck / f"best-{stem}.safetensors"):
+        for f in (last, state, validated_file, ck / f"best-{stem}.safetensors"):
             f.unlink(missing_ok=True)
         free = shutil.disk_usage(out_dir).free / 2**20 if out_dir.is_dir() else float("nan")
         kept = f"the checkpoint of step {prev['step']} is intact" if prev else "none was kept"
@@ -260,7 +260,7 @@ def save_checkpoint(
     }
     validated = dict((prev or {}).get("validated") or {})
     if keep_validated:
-        validated[str(int(step))] = kept.relative_to(out_dir).as_posix()
+        validated[str(int(step))] = validated_file.relative_to(out_dir).as_posix()
     if validated:
         pointer["validated"] = validated
     if prev is not None:

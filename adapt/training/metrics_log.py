@@ -30,14 +30,8 @@ class MetricsLog:
     def __init__(self, out_dir: Path, keep_until: int | None):
         self.jsonl, self.csv = out_dir / "metrics.jsonl", out_dir / "metrics.csv"
         self.rows: list[dict] = []
-        if keep_until is not None and self.jsonl.is_file():
-            for line in self.jsonl.read_text().splitlines():
-                try:
-                    row = json.loads(line)
-                except json.JSONDecodeError:  # a line cut by a kill
-                    continue
-                if row.get("step", 0) <= keep_until:
-                    self.rows.append(row)
+        if keep_until is not None:
+            self.rows = [r for r in read_rows(self.jsonl) if r.get("step", 0) <= keep_until]
         self.columns: list[str] = []
         for row in self.rows:
             self._add_columns(row)
@@ -71,19 +65,25 @@ class MetricsLog:
                 csv.DictWriter(f, fieldnames=self.columns, restval="").writerow(row)
 
 
+def read_rows(jsonl: Path) -> list[dict[str, Any]]:
+    """The rows of a ``metrics.jsonl`` (none without the file; a line cut by a kill skipped)."""
+    if not jsonl.is_file():
+        return []
+    rows = []
+    for line in jsonl.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
+
+
 def validation_history(out_dir: str | Path) -> list[dict[str, Any]]:
     """The validations of a run folder's ``metrics.jsonl``, in step order: one
     ``{"step": s, <metric>: value, ...}`` per validated step (the ``val/`` prefix dropped; the
     last row of a step wins). Empty without the file."""
-    path = Path(out_dir) / "metrics.jsonl"
-    if not path.is_file():
-        return []
     by_step: dict[int, dict[str, Any]] = {}
-    for line in path.read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:  # a line cut by a kill
-            continue
+    for row in read_rows(Path(out_dir) / "metrics.jsonl"):
         val = {k[4:]: v for k, v in row.items() if k.startswith("val/")}
         if val and "step" in row:
             by_step[int(row["step"])] = {"step": int(row["step"]), **val}
