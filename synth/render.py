@@ -243,6 +243,25 @@ class _CachedMesh:
     signature: tuple[int, int]  # (vertices, faces), to catch a key reused for another mesh
 
 
+def _ordered_light_scene(pyrender: Any) -> type:
+    """A pyrender Scene class that hands its lights to the shader in the order they were added.
+
+    pyrender keeps light nodes in sets of Node objects, which iterate in an order of their ids:
+    a different order on every render. The shader sums the lights in that order, and a float
+    sum in another order rounds differently in a few pixels (measured with
+    ``bench/render_determinism.py``: the same view rendered again changed one pixel by one grey
+    level in about 1 of 80 views, under llvmpipe and softpipe alike). The Renderer names its
+    lights ``light-000``, ``light-001``, ... so sorting by name restores the order of addition.
+    """
+
+    class OrderedLightScene(pyrender.Scene):
+        @property
+        def light_nodes(self) -> list:
+            return sorted(super().light_nodes, key=lambda node: node.name or "")
+
+    return OrderedLightScene
+
+
 def _stable_program_cache(pyrender: Any) -> Any:
     """A pyrender shader cache whose keys do not depend on the GL context handle.
 
@@ -328,7 +347,9 @@ class Renderer:
         self.separate_depth_pass = (
             multisampled if separate_depth_pass is None else bool(separate_depth_pass)
         )
-        self._scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0] * 3)
+        self._scene = _ordered_light_scene(pyrender)(
+            bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0] * 3
+        )
         self._camera = pyrender.IntrinsicsCamera(1.0, 1.0, 0.0, 0.0, znear=0.1, zfar=10.0)
         self._camera_node = self._scene.add(self._camera, pose=np.eye(4))
         self._light_nodes: list[Any] = []
@@ -428,7 +449,8 @@ class Renderer:
                 obj = pyrender.PointLight(color=light.color, intensity=light.intensity)
                 pose = np.eye(4)
                 pose[:3, 3] = p
-            self._light_nodes.append(self._scene.add(obj, pose=pose))
+            name = f"light-{len(self._light_nodes):03d}"  # the shader's order, see below
+            self._light_nodes.append(self._scene.add(obj, name=name, pose=pose))
 
     def _show_only(self, node: Any) -> None:
         for entry in self._cache.values():

@@ -197,6 +197,22 @@ def test_lighting_changes_shading_not_geometry(renderers):
         Light("spot", np.ones(3), 1.0, np.zeros(3))
 
 
+def test_lights_reach_the_shader_in_their_order(renderers):
+    # pyrender's own sets of light nodes iterate in an order of object ids, so the shader summed
+    # the lights in another order on each render and a few pixels rounded differently.
+    r = renderers["single"]
+    colors = [[1.0, 0.1 * i, 0.0] for i in range(5)]
+    lights = [
+        Light("point" if i % 2 else "directional", c, 1.0, [0.1, 0.2, 1.0])
+        for i, c in enumerate(colors)
+    ]
+    for _ in range(2):
+        r.render(unit_box(), "box", oblique_camera(), Lighting(ambient=0.2, lights=lights))
+        nodes = r._scene.light_nodes
+        assert [n.name for n in nodes] == [f"light-{i:03d}" for i in range(5)]
+        np.testing.assert_allclose([n.light.color for n in nodes], colors)
+
+
 def test_mesh_cache_reuse_and_eviction():
     mesh, cam = unit_box(), oblique_camera()
     with Renderer(W, H, cache_size=2) as r:
