@@ -449,7 +449,7 @@ class Renderer:
                 obj = pyrender.PointLight(color=light.color, intensity=light.intensity)
                 pose = np.eye(4)
                 pose[:3, 3] = p
-            name = f"light-{len(self._light_nodes):03d}"  # the shader's order, see below
+            name = f"light-{len(self._light_nodes):03d}"  # the order _ordered_light_scene sorts by
             self._light_nodes.append(self._scene.add(obj, name=name, pose=pose))
 
     def _show_only(self, node: Any) -> None:
