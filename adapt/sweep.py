@@ -84,6 +84,10 @@ RUN_IRRELEVANT = (
     ("train", "keep_validated"),
 )
 
+#: Trainer keys that choose which validated step is ``best``: with ``train.keep_validated`` they
+#: are left out of a fine-tune's identity too, and a change re-chooses among the kept weights.
+RESELECTABLE = ("best_metric", "best_mode", "best_tolerance")
+
 
 #: Keys added to the recipe after fine-tunes were run without them, with the value that gives
 #: the behaviour of those runs: at that value a key is left out of the identity, so the older
@@ -240,12 +244,19 @@ def sweep_matchers(conf: dict[str, Any]) -> list[str]:
 def recipe_identity(ft_conf: dict[str, Any]) -> dict[str, Any]:
     """The fine-tune config without the keys of :data:`RUN_IRRELEVANT` (canonical JSON)."""
     out = json.loads(dump_json(ft_conf))
+    keep_validated = bool((out.get("train") or {}).get("keep_validated"))
     for section, key in RUN_IRRELEVANT:
         if isinstance(out.get(section), dict):
             out[section].pop(key, None)
     for (section, key), value in LEGACY_VALUES.items():
         if isinstance(out.get(section), dict) and out[section].get(key) == value:
             out[section].pop(key)
+    train = out.get("train")
+    if isinstance(train, dict) and keep_validated:
+        # with every validated step's weights kept, the rule that picks best among them is
+        # applied again on resume, without training (run_state, Trainer._reselect_best)
+        for key in RESELECTABLE:
+            train.pop(key, None)
     data = out.get("data")
     if isinstance(data, dict) and data.get("train_ids") is not None:
         # with explicit training objects the exclusion list only guards them; it lists the
@@ -298,8 +309,9 @@ def card_identity(card: dict[str, Any]) -> dict[str, Any]:
 
 def run_state(folder: Path, ft_conf: dict[str, Any]) -> str:
     """``finished``, ``partial`` (resumable) or ``empty`` for a fine-tune folder. A run whose
-    steps are done but whose card has no validated ``operating_point`` yet is ``partial``:
-    resuming it only chooses the threshold.
+    steps are done but whose card has no validated ``operating_point`` yet, or whose ``best``
+    was chosen by another rule (:data:`RESELECTABLE`), is ``partial``: resuming it only
+    chooses the threshold, or best and then the threshold.
 
     Raises:
         SweepError: the folder holds a run of another recipe.
@@ -329,7 +341,15 @@ def run_state(folder: Path, ft_conf: dict[str, Any]) -> str:
         # otherwise be scored at the recipe's threshold, under another protocol than its row
         validated = int((card.get("pairs") or {}).get("val", 0)) > 0
         chosen = operating_point_current(card, ft_conf) or not validated
-        if done and chosen and (folder / "best.safetensors").is_file():
+        ran = card.get("trainer_conf") or {}
+        # resuming with another selection rule chooses best again (no training); without
+        # validation the trainer picks by training loss, whatever the recipe says
+        same_rule = (
+            not validated
+            or not ran
+            or all(ran.get(k) == ft_conf["train"].get(k, ran.get(k)) for k in RESELECTABLE)
+        )
+        if done and chosen and same_rule and (folder / "best.safetensors").is_file():
             return "finished"
     return "partial"
 

@@ -33,6 +33,7 @@ from adapt.training import (
     select_trainable,
 )
 from adapt.training import checkpoint as ckpt
+from adapt.training.engine import replay_best
 from synth.config import ConfigError
 
 REPO = Path(__file__).resolve().parent.parent
@@ -575,6 +576,68 @@ def test_best_tolerance_keeps_the_later_checkpoint_within_noise(tmp_path):
     assert s["best"]["step"] == 4
     with pytest.raises(ConfigError, match="best_tolerance"):
         make(tmp_path / "neg", best_tolerance=-1.0)
+
+
+def test_replay_best_reaches_the_trainers_choice(tmp_path):
+    """The rule replayed on logged values picks what the trainer picked one value at a time,
+    for every tolerance and both modes (random value sequences)."""
+    rng = random.Random(0)
+    for trial in range(200):
+        values = [round(rng.uniform(30, 50), 1) for _ in range(rng.randint(2, 6))]
+        tol, mode = rng.choice([0.0, 1.0, 2.0, 5.0]), rng.choice(["max", "min"])
+        t = make(tmp_path / str(trial), validate=lambda m: {})
+        t.best.update(value=values[0], step=0, top=values[0], start_value=values[0])
+        t.conf.update(best_metric="s", best_mode=mode, best_tolerance=tol)
+        for step, v in enumerate(values[1:], start=1):
+            t.step = step
+            t._update_best({"s": v}, None)
+        replayed = replay_best(list(enumerate(values)), mode, tol)
+        assert (replayed["step"], replayed["top"]) == (t.best["step"], t.best["top"]), values
+    with pytest.raises(ValueError, match="step 0"):
+        replay_best([(2, 1.0)], "max", 0.0)
+
+
+def test_a_changed_selection_rule_rechooses_best_among_kept_weights_on_resume(tmp_path, caplog):
+    """Resuming a finished run with another best_tolerance trains nothing: best moves to the
+    kept weights of the step the new rule picks from the logged values, the pointer, state and
+    card say so, and a further resume keeps it. Without kept weights it is refused."""
+    values = [40.0, 45.0, 44.0, 43.5]  # steps 0, 2, 4, 6: strict keeps 2, tolerance 2 keeps 6
+    snaps = {}
+
+    def validate(model):
+        snaps[len(snaps)] = {k: v.clone() for k, v in model.state_dict().items()}
+        return {"score": values[len(snaps) - 1]}
+
+    kw = dict(steps=6, val_every=2, best_metric="score", best_mode="max", keep_validated=True,
+              validate_at_start=True)  # fmt: skip
+    assert make(tmp_path, validate=validate, **kw).fit()["best"]["step"] == 2
+    last = weights(tmp_path / "last.safetensors")
+    n_rows = len((tmp_path / "metrics.jsonl").read_text().splitlines())
+    with caplog.at_level(logging.WARNING, logger="adapt.training.engine"):
+        s = make(tmp_path, validate=validate, best_tolerance=2.0, **kw).fit(resume=True)
+    assert s["steps_this_run"] == 0 and len(snaps) == 4  # no training, no validation
+    assert s["best"]["step"] == 6 and s["best"]["value"] == 43.5 and s["best"]["top"] == 45.0
+    assert "chosen again" in s["best"]["source"] and "best_tolerance 0.0 -> 2.0" in caplog.text
+    assert_same(weights(tmp_path / "best.safetensors"), snaps[3])
+    assert_same(weights(tmp_path / "last.safetensors"), last)
+    ptr = ckpt.read_pointer(tmp_path)
+    assert ptr["best"] == ptr["validated"]["6"] and ptr["best_step"] == 6
+    card = json.loads((tmp_path / "card.json").read_text())
+    assert card["best"]["step"] == 6 and card["trainer_conf"]["best_tolerance"] == 2.0
+    assert len((tmp_path / "metrics.jsonl").read_text().splitlines()) == n_rows
+    # back to strict: step 2 again; a resume at the same rule changes nothing
+    assert make(tmp_path, validate=validate, **kw).fit(resume=True)["best"]["step"] == 2
+    assert_same(weights(tmp_path / "best.safetensors"), snaps[1])
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="adapt.training.engine"):
+        assert make(tmp_path, validate=validate, **kw).fit(resume=True)["best"]["step"] == 2
+    assert "chosen again" not in caplog.text
+
+    snaps.clear()
+    off = {**kw, "keep_validated": False}
+    make(tmp_path / "off", validate=validate, **off).fit()
+    with pytest.raises(TrainingError, match="keep_validated was off"):
+        make(tmp_path / "off", validate=validate, best_tolerance=2.0, **off).fit(resume=True)
 
 
 # ----------------------------------------------------------------------------- schedule

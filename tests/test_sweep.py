@@ -554,6 +554,38 @@ def test_a_threshold_chosen_by_another_rule_or_on_other_pairs_is_re_chosen(tmp_p
     assert run_state(folder, more) == "partial"
 
 
+def test_a_best_picked_by_another_rule_is_picked_again_without_training(tmp_path):
+    """With every validated step's weights kept, the rule that picks best (train.best_tolerance
+    and the metric) is not part of a fine-tune: a run picked by another one is resumed, which
+    picks again among the kept weights (Trainer._reselect_best). Without kept weights another
+    rule is another fine-tune."""
+    from adapt.evaluation.operating_point import RULE
+    from adapt.sweep import recipe_identity, run_state
+
+    ft, folder = _started_fine_tune(tmp_path, "lightglue")
+    assert ft["train"]["keep_validated"] is True
+    (folder / "best.safetensors").write_bytes(b"")
+    card = {"recipe": ft, "steps": ft["train"]["steps"], "pairs": {"train": 8, "val": 4},
+            "operating_point": {"match_threshold": 0.1, "rule": RULE},
+            "trainer_conf": dict(ft["train"])}  # fmt: skip
+    (folder / "card.json").write_text(dump_json(card))
+    assert run_state(folder, ft) == "finished"
+    other = json.loads(dump_json(ft))
+    other["train"]["best_tolerance"] = 5.0
+    assert recipe_identity(other) == recipe_identity(ft)
+    assert run_state(folder, other) == "partial"
+    card["trainer_conf"]["best_tolerance"] = 5.0  # what the resume leaves behind
+    (folder / "card.json").write_text(dump_json(card))
+    assert run_state(folder, other) == "finished"
+    card["pairs"]["val"] = 0  # no validation: picked by training loss, whatever the recipe says
+    card["trainer_conf"]["best_metric"] = "loss"
+    (folder / "card.json").write_text(dump_json(card))
+    assert run_state(folder, other) == "finished"
+    for conf in (ft, other):
+        conf["train"]["keep_validated"] = False
+    assert recipe_identity(other) != recipe_identity(ft)
+
+
 def test_a_trained_fine_tune_without_its_threshold_is_resumed(tmp_path):
     """A run stopped after its last step but before it chose its match threshold on
     validation must not be scored at the recipe's threshold: it is resumed, which only

@@ -302,6 +302,29 @@ def refresh_views(out_dir: str | Path, pointer: dict | None = None) -> None:
         fsync_dir(out_dir)
 
 
+def point_best_at(out_dir: str | Path, step: int) -> dict:
+    """Make the kept weights of validated ``step`` the checkpoint's ``best`` (the pointer's
+    ``validated`` files, see ``keep_validated`` of :func:`save_checkpoint`); returns the new
+    pointer. Used when another rule chooses ``best`` among them.
+
+    Raises:
+        CheckpointError: no checkpoint, or no kept weights of that step.
+    """
+    out_dir = Path(out_dir)
+    pointer = read_pointer(out_dir)
+    kept = ((pointer or {}).get("validated") or {}).get(str(int(step)))
+    if pointer is None or kept is None or not (out_dir / kept).is_file():
+        raise CheckpointError(
+            f"{out_dir} keeps no weights of validated step {step} (train.keep_validated was "
+            "off, or the file is gone), so best cannot point at it"
+        )
+    pointer = {**pointer, "best": kept}
+    atomic_write_json(out_dir / POINTER, pointer)
+    refresh_views(out_dir, pointer)
+    prune(out_dir, pointer)
+    return pointer
+
+
 def prune(out_dir: str | Path, pointer: dict | None = None) -> None:
     """Delete files in ``checkpoints/`` that ``pointer`` does not name, and stale temp files."""
     out_dir = Path(out_dir)

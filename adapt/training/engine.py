@@ -36,7 +36,7 @@ import logging
 import math
 import numbers
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -52,7 +52,7 @@ from synth.config import Check, ConfigError, merge
 from . import checkpoint as ckpt
 from . import distributed as dist_utils
 from .loading import make_loader, to_device
-from .metrics_log import MetricsLog, log_scalars, open_tensorboard
+from .metrics_log import MetricsLog, log_scalars, open_tensorboard, read_rows
 from .optim import (
     grad_scaler,
     l2sp_anchor,
@@ -100,6 +100,47 @@ def _numeric_metrics(raw: Any) -> dict[str, float]:
     if dropped:
         log.debug("validation entries that are not numbers are not logged: %s", dropped)
     return out
+
+
+# ----------------------------------------------------------------------------- best
+#: The trainer keys that decide which validated checkpoint is ``best``. A resumed run whose
+#: saved conf differs in one of them chooses ``best`` again among its kept validated weights.
+SELECTION_KEYS = ("best_metric", "best_mode", "best_tolerance")
+
+
+def is_better(
+    value: float, top: float | None, start: float | None, mode: str, tolerance: float
+) -> bool:
+    """Whether a validation ``value`` becomes ``best``: it beats ``top`` (the best value seen
+    so far; None: nothing seen yet) or, with ``tolerance`` > 0, is no worse than ``top`` by more
+    than it; and in any case it beats ``start``, the starting weights' value (None: unknown),
+    so that a fine-tune that only hurts keeps its base. ``mode``: ``max`` or ``min``."""
+    sign = 1.0 if mode == "max" else -1.0
+    delta = math.inf if top is None else sign * (value - top)
+    better = delta > 0 or (tolerance > 0 and delta >= -tolerance)
+    return better and (start is None or sign * (value - start) > 0)
+
+
+def new_top(value: float, top: float | None, mode: str) -> float:
+    """The best value seen once ``value`` has been seen after ``top``."""
+    if top is None:
+        return value
+    return max(value, top) if mode == "max" else min(value, top)
+
+
+def replay_best(values: Sequence[tuple[int, float]], mode: str, tolerance: float) -> dict[str, Any]:
+    """The ``best`` the trainer keeps from the validation ``values`` ``[(step, value)]`` (in
+    step order, the first being the starting weights' at step 0): ``{"step", "value", "top",
+    "start_value"}``, as :meth:`Trainer._update_best` reaches it one validation at a time."""
+    if not values or values[0][0] != 0:
+        raise ValueError("replay_best needs the starting weights' value (step 0) first")
+    start = float(values[0][1])
+    best = {"step": 0, "value": start, "top": start, "start_value": start}
+    for step, value in values[1:]:
+        if is_better(value, best["top"], start, mode, tolerance):
+            best.update(step=int(step), value=float(value))
+        best["top"] = float(new_top(value, best["top"], mode))
+    return best
 
 
 # ----------------------------------------------------------------------------- trainer
@@ -529,18 +570,11 @@ class Trainer:
         if value is None or not math.isfinite(value):
             return False
         top = self.best.get("top", self.best.get("value"))
-        tol = float(self.conf["best_tolerance"])
-        sign = 1.0 if mode == "max" else -1.0
-        # > 0: better than the best seen; a tolerance also accepts "no worse than top - tol"
-        delta = math.inf if top is None else sign * (value - top)
-        better = delta > 0 or (tol > 0 and delta >= -tol)
         start = self.best.get("start_value")
-        if start is not None and not sign * (value - start) > 0:
-            better = False  # never prefer a checkpoint that does not beat the starting weights
-        new_top = value if delta > 0 else top
+        better = is_better(value, top, start, mode, float(self.conf["best_tolerance"]))
         if better:
             self.best.update(value=float(value), step=self.step, source=source)
-        self.best["top"] = float(new_top)
+        self.best["top"] = float(new_top(value, top, mode))
         return better
 
     # ------------------------------------------------------------------ checkpoint & card
@@ -638,6 +672,11 @@ class Trainer:
             ckpt.prune(self.out_dir)
             metrics = MetricsLog(self.out_dir, keep_until=start)
             self.tb = open_tensorboard(self.out_dir, purge_step=start if start else None)
+        if loaded is not None and self.validate is not None:
+            before = loaded[2]["conf"]
+            changed = {k: (before.get(k), c[k]) for k in SELECTION_KEYS if before.get(k) != c[k]}
+            if changed:
+                self._reselect_best(changed)
         if start >= steps:
             if start > steps:
                 log.warning(
@@ -771,6 +810,42 @@ class Trainer:
         self._checkpoint(math.isfinite(value), validated=True)
         if self.main and metrics is not None:
             metrics.append({"step": 0, "time": 0.0, **{f"val/{k}": v for k, v in val.items()}})
+
+    def _reselect_best(self, changes: Mapping[str, tuple[Any, Any]]) -> None:
+        """Choose ``best`` again after a resume changed the selection keys ``changes`` (``{key:
+        (before, now)}``), without training: the rule is replayed (:func:`replay_best`) on the
+        validation values of ``metrics.jsonl`` and ``best`` points at the kept weights
+        (``train.keep_validated``) of the step it picks."""
+        said = ", ".join(f"{k} {a} -> {b}" for k, (a, b) in changes.items())
+        result: Any = None
+        if self.main:
+            key = f"val/{self.conf['best_metric']}"
+            rows = read_rows(self.out_dir / "metrics.jsonl")
+            values = [(int(r["step"]), float(r[key])) for r in rows
+                      if key in r and int(r["step"]) <= self.step]  # fmt: skip
+            kept = (ckpt.read_pointer(self.out_dir) or {}).get("validated") or {}
+            missing = [s for s, _ in values if str(s) not in kept]
+            if not values or values[0][0] != 0 or missing:
+                result = (
+                    f"{self.out_dir}: the rule that picks best changed ({said}), but "
+                    + (f"the weights of validated steps {missing} were not kept "
+                       "(train.keep_validated was off)" if missing else
+                       f"metrics.jsonl has no {key} of the starting weights (step 0)")
+                    + ", so best cannot be chosen again without training; resume with the "
+                    "run's own values, or train afresh into another folder"
+                )  # fmt: skip
+            else:
+                result = replay_best(values, self.conf["best_mode"], self.conf["best_tolerance"])
+                if result["step"] != self.best.get("step"):
+                    ckpt.point_best_at(self.out_dir, int(result["step"]))
+                log.warning("the rule that picks best changed (%s): best is chosen again among "
+                            "%d kept validated checkpoints: step %s (was %s)", said, len(values),
+                            result["step"], self.best.get("step"))  # fmt: skip
+        result = dist_utils.broadcast_object(result)
+        if isinstance(result, str):
+            raise TrainingError(result)
+        self.best.update(result, source="validate (chosen again: " + said + ")")
+        self._checkpoint(False)
 
     def _summary(self, start: int) -> dict:
         wall = self._session_elapsed()
