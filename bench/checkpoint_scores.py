@@ -118,6 +118,29 @@ def candidates(run: Path) -> dict[str, Path | None]:
     return out
 
 
+def reused_scores(
+    path: str | None, card: dict, split: dict, pairs_per_object: int, names: Sequence[str]
+) -> dict[str, dict]:
+    """The scores of ``names`` from an earlier output ``path``, which must have scored the same
+    base weights on the same tuning and validation objects at the same pairs per object (the
+    three fine-tunes of a matcher share a base, so its scores need computing once)."""
+    if path is None:
+        return {}
+    earlier = json.loads(Path(path).read_text())
+    earlier_base = json.loads((Path(earlier["run"]) / "card.json").read_text())["base"]["path"]
+    same = {
+        "base weights": (earlier_base, card["base"]["path"]),
+        "tuning objects": (earlier["tune_objects"], split["tune"]),
+        "validation objects": (earlier["val_objects"], split["val"]),
+        "pairs per object": (earlier["pairs_per_object"], pairs_per_object),
+    }
+    for what, (theirs, ours) in same.items():
+        if theirs != ours:
+            raise SystemExit(f"--reuse {path}: its {what} differ ({theirs} vs {ours})")
+    return {n: {k: v for k, v in earlier["scores"][n].items() if k != "mean_gain"}
+            for n in names if n in earlier["scores"]}  # fmt: skip
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--meshes", required=True)
@@ -127,6 +150,11 @@ def main() -> int:
     ap.add_argument("--recipe", default="quick")
     ap.add_argument("--also", action="append", default=[],
                     help="a reference model scored on the same pairs (e.g. lightglue)")  # fmt: skip
+    ap.add_argument(
+        "--reuse",
+        help="scores of a run with the same base, split and pairs "
+        "(an earlier --out): its base and --also scores are taken, not recomputed",
+    )
     ap.add_argument("--out", required=True, help="JSON file for the scores")
     args = ap.parse_args()
 
@@ -137,8 +165,9 @@ def main() -> int:
     val = [scorer.records[i] for i in split["val"]]
     datasets = scorer.test_sets(split["tune"])
     card = json.loads((run / "card.json").read_text())
-    scores = {}
+    scores = reused_scores(args.reuse, card, split, args.pairs_per_object, ["base", *args.also])
     models = {**candidates(run), **{name: None for name in args.also}}
+    models = {name: w for name, w in models.items() if name not in scores}
     with tempfile.TemporaryDirectory() as tmp:
         for name, weights in models.items():
             if weights is not None:
