@@ -1,6 +1,6 @@
 """Replay checkpoint-selection rules on fine-tunes whose kept steps were scored on tuning objects.
 
-A fine-tune validates every ``train.validate_every`` steps on a small validation set (64 pairs)
+A fine-tune validates every ``train.val_every`` steps on a small validation set (64 pairs)
 and keeps the step its rule picks (``train.best_tolerance``; never one that fails to beat step 0).
 ``bench/checkpoint_scores.py`` scores every kept step on test-style pairs of the *tuning* objects
 (336 pairs at 8 per object and subset). This script asks, for each rule, which step it would
@@ -8,7 +8,8 @@ have kept from the validation values the run logged, and what that step scores o
 pairs, as a mean gain of rot acc@5/10/20 over the base (points):
 
 - ``strict``: the best validation value; a later equal value does not replace it.
-- ``tolerance T``: the engine's rule: a later value within T of the best so far replaces it.
+- ``tolerance T``: the trainer's rule (``train.best_tolerance``): a later value within T of the
+  best so far replaces it.
 - ``last``: the final step, whatever validation says.
 - ``last unless below base``: the final step if its validation value beats step 0, else the base.
 - ``larger validation``: the step with the best score on half of the tuning objects (168 pairs,
@@ -17,18 +18,21 @@ pairs, as a mean gain of rot acc@5/10/20 over the base (points):
 - ``oracle``: the best step on all tuning pairs; a ceiling, not a rule.
 
 Every rule but ``larger validation`` is judged on the same 336 pairs; the cross-fitted one on
-the same pairs too, each half by the other half's choice. Differences to the engine's rule are
+the same pairs too, each half by the other half's choice. Differences to the reference rule are
 paired per pair and pooled over runs (the runs' pairs are the same pairs, so the pooled SE is
-an approximation that ignores that correlation).
+an approximation that ignores that correlation). The report also gives the noise of a
+validation difference between consecutive kept steps: their paired SE on the tuning pairs,
+scaled to the validation set's size (the scale of a sensible tolerance).
 
     .venv/bin/python bench/checkpoint_rules.py runs/checkpoint_scores_v7/*.json \\
-        --out docs/results/checkpoint_rules_v7.md
+        --out docs/results/checkpoint_selection/rules_v7.md
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -44,10 +48,26 @@ def pair_gain(rot_err: Sequence[float], base_err: Sequence[float]) -> np.ndarray
     return np.mean([(e < t).astype(float) - (b < t) for t in THRESHOLDS], axis=0)
 
 
-def validation_values(run: Path) -> dict[int, float]:
+def metrics_file(scores_file: Path, run: Path) -> Path:
+    """The fine-tune's ``metrics.jsonl``: a copy beside the scores file
+    (``<scores>.metrics.jsonl``, as docs/results keeps them) or the one in its run folder."""
+    beside = scores_file.with_suffix(".metrics.jsonl")
+    return beside if beside.is_file() else run / "metrics.jsonl"
+
+
+def validation_pairs(metrics: Path) -> float:
+    """How many pairs the fine-tune validated on (``val/n_pairs`` of its log)."""
+    for line in metrics.read_text().splitlines():
+        row = json.loads(line)
+        if "val/n_pairs" in row:
+            return float(row["val/n_pairs"])
+    raise SystemExit(f"{metrics} logs no validation")
+
+
+def validation_values(metrics: Path) -> dict[int, float]:
     """``{step: val/acc_mean}`` that the fine-tune logged (step 0 is its base)."""
     out = {}
-    for line in (run / "metrics.jsonl").read_text().splitlines():
+    for line in metrics.read_text().splitlines():
         row = json.loads(line)
         if "val/acc_mean" in row:
             out[int(row["step"])] = float(row["val/acc_mean"])
@@ -55,7 +75,7 @@ def validation_values(run: Path) -> dict[int, float]:
 
 
 def engine_rule(values: dict[int, float], tolerance: float) -> int:
-    """The step the training engine keeps (``Trainer._is_better``): a value must beat the
+    """The step the training engine keeps (``Trainer._update_best``): a value must beat the
     best so far, or be within ``tolerance`` of it, and must beat step 0."""
     start = values[0]
     best, top = 0, start
@@ -77,12 +97,16 @@ def last_rule(values: dict[int, float], unless_below_base: bool) -> int:
 
 RULES: dict[str, Callable[[dict[int, float]], int]] = {
     "strict": lambda v: engine_rule(v, 0.0),
-    "tolerance 2 (engine)": lambda v: engine_rule(v, 2.0),
+    "tolerance 2 (sweep v7)": lambda v: engine_rule(v, 2.0),
+    "tolerance 3": lambda v: engine_rule(v, 3.0),
+    "tolerance 4": lambda v: engine_rule(v, 4.0),
     "tolerance 5": lambda v: engine_rule(v, 5.0),
+    "tolerance 6 (recipe since session 17)": lambda v: engine_rule(v, 6.0),
+    "tolerance inf": lambda v: engine_rule(v, math.inf),
     "last": lambda v: last_rule(v, False),
     "last unless below base": lambda v: last_rule(v, True),
 }
-ENGINE_RULE = "tolerance 2 (engine)"
+REFERENCE_RULE = "tolerance 2 (sweep v7)"  # the quick recipe's rule of the sweep-v7 fine-tunes
 
 
 def object_halves(n_pairs: int, pairs_per_object: int) -> np.ndarray:
@@ -116,7 +140,8 @@ def replay(scores_file: Path) -> dict:
     for name, sc in scores.items():
         if name.startswith("step "):
             gains[int(name.split()[1])] = pair_gain(sc["rot_err"], base)
-    values = validation_values(run)
+    metrics = metrics_file(scores_file, run)
+    values = validation_values(metrics)
     missing = sorted(set(values) - set(gains))
     if missing:
         raise SystemExit(f"{scores_file}: validated steps {missing} have no tuning scores")
@@ -133,8 +158,15 @@ def replay(scores_file: Path) -> dict:
     per_pair["larger validation"] = cross
     oracle = max(gains, key=lambda s: float(gains[s].mean()))
     chosen["oracle"], per_pair["oracle"] = oracle, gains[oracle]
+    steps = sorted(gains)
+    # the noise of a validation difference between consecutive kept steps, at the validation
+    # set's size: the paired SE on the tuning pairs, scaled by sqrt(tuning pairs / val pairs)
+    n_val = int(round(validation_pairs(metrics)))
+    step_se = [mean_se(gains[b] - gains[a])[1] * math.sqrt(len(base) / n_val)
+               for a, b in zip(steps[:-1], steps[1:])]  # fmt: skip
     return {
         "name": run.name,
+        "step_se_at_validation": step_se,
         "validation": values,
         "tuning": {s: 100 * float(g.mean()) for s, g in sorted(gains.items())},
         "chosen": chosen,
@@ -148,7 +180,7 @@ def mean_se(x: np.ndarray) -> tuple[float, float]:
 
 
 def report(runs: Sequence[dict]) -> str:
-    """The markdown report: per run, then each rule against the engine's rule."""
+    """The markdown report: per run, then each rule against the reference rule."""
     lines = ["## Per fine-tune", ""]
     lines += ["validation acc_mean (64 pairs) and tuning gain (points over base) per kept step;"
               " the step each rule keeps", ""]  # fmt: skip
@@ -160,8 +192,13 @@ def report(runs: Sequence[dict]) -> str:
                           for s in sorted(r["validation"]))  # fmt: skip
         picks = " | ".join(f"{r['chosen'][k]} ({mean_se(r['per_pair'][k])[0]:+.1f})" for k in rules)
         lines.append(f"| {r['name']} | {steps} | {picks} |")
-    lines += ["", "## Rules against the engine's (mean tuning gain over the runs)", ""]
-    lines.append("| rule | runs | mean gain | minus engine, pooled pairs |")
+    se = [x for r in runs for x in r["step_se_at_validation"]]
+    lines += ["", "Paired SE of the validation difference between consecutive kept steps, "
+              f"estimated from the tuning pairs at the validation set's size: median "
+              f"{np.median(se):.1f}, range {min(se):.1f}-{max(se):.1f} points "
+              f"({len(se)} step pairs)."]  # fmt: skip
+    lines += ["", f"## Each rule against {REFERENCE_RULE}: mean tuning gain over the runs", ""]
+    lines.append("| rule | runs | mean gain | minus tolerance 2, pooled pairs |")
     lines.append("|---|---:|---:|---:|")
     groups = {"all": runs}
     for r in runs:
@@ -169,7 +206,8 @@ def report(runs: Sequence[dict]) -> str:
     for group, members in groups.items():
         for k in rules:
             gain = np.mean([mean_se(r["per_pair"][k])[0] for r in members])
-            diff = np.concatenate([r["per_pair"][k] - r["per_pair"][ENGINE_RULE] for r in members])
+            ref = REFERENCE_RULE
+            diff = np.concatenate([r["per_pair"][k] - r["per_pair"][ref] for r in members])
             m, se = mean_se(diff)
             lines.append(f"| {group}: {k} | {len(members)} | {gain:+.1f} | {m:+.1f} ± {se:.1f} |")
     return "\n".join(lines) + "\n"

@@ -58,11 +58,12 @@ train:
   grad_clip: 1.0
   l2sp: 0.0                  # pull towards the base weights (0 = off)
   val_every: 200
-  # Keep the later checkpoint when its validation acc_mean is within 2 points of the best so far
-  # (64 validation pairs cannot tell such checkpoints apart). Measured with 30 instances: the
-  # strict rule kept step 200 (44.8 vs 43.2 at 400/600); step 600 was better on 420 tuning-object
-  # pairs by +2.9 points (SE 1.3) with 9 failures instead of 48.
-  best_tolerance: 2.0
+  # Keep the later checkpoint when its validation acc_mean is within 6 points of the best so far
+  # (and beats the base): 64 validation pairs cannot tell such checkpoints apart. 6 = two paired
+  # SE of a step-to-step validation difference (3.3 points, measured on the sweep-v7 fine-tunes'
+  # tuning-object scores scaled to 64 pairs). On those tuning objects 6 instead of 2 (sessions
+  # 4-16) gained +2.0 +- 0.6 points over five fine-tunes (docs/results/checkpoint_selection.md).
+  best_tolerance: 6.0
   # Keep the weights of every validated step (about 50 MB each for OmniGlue / SuperGlue), so
   # that a change of the validation rule can choose among them without training again.
   keep_validated: true
