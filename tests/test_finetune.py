@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import load_file
 
 from adapt.cli import main
 from adapt.finetuning import FinetuneJob
@@ -306,6 +307,28 @@ def test_operating_point_is_chosen_on_validation_and_used_by_eval(finished):
     conf["eval"]["match_threshold"] = 0.3
     fixed = load_eval_model(str(ckpt), conf)
     assert fixed.matcher_conf["filter_threshold"] == 0.3 and fixed.validated is None
+
+
+def test_resuming_with_another_best_tolerance_picks_best_again_without_training(
+    finished, meshes, tmp_path, capsys
+):
+    """`adapt finetune --resume train.best_tolerance=...` on a finished run: no step is trained,
+    best becomes the kept weights of the step the new rule picks, and the card says so."""
+    tmp = finished[0]
+    folder = tmp_path / "ckpt"
+    shutil.copytree(tmp / "ckpt", folder)
+    last = load_file(str(folder / "last.safetensors"))
+    args = ["finetune", "--quiet", "--resume", "--meshes", str(meshes), "--out", str(folder)]
+    rc = main([*args, *TINY, f"data.cache_dir={tmp / 'cache'}", "train.best_tolerance=100"])
+    assert rc == 0 and "nothing to train" in capsys.readouterr().out
+    card = json.loads((folder / "card.json").read_text())
+    assert "chosen again: best_tolerance 6.0 -> 100.0" in card["best"]["source"]
+    assert card["trainer_conf"]["best_tolerance"] == 100.0 and card["operating_point"]
+    pointer = json.loads((folder / "checkpoint.json").read_text())
+    kept = folder / pointer["validated"][str(card["best"]["step"])]
+    assert (folder / "best.safetensors").read_bytes() == kept.read_bytes()
+    now = load_file(str(folder / "last.safetensors"))  # rewritten with the new trainer state
+    assert now.keys() == last.keys() and all(torch.equal(now[k], last[k]) for k in last)
 
 
 def test_the_operating_point_is_chosen_on_data_threshold_pairs(finished, meshes, tmp_path):
