@@ -580,10 +580,12 @@ def test_best_tolerance_keeps_the_later_checkpoint_within_noise(tmp_path):
 
 def test_replay_best_reaches_the_trainers_choice(tmp_path):
     """The rule replayed on logged values picks what the trainer picked one value at a time,
-    for every tolerance and both modes (random value sequences)."""
+    for every tolerance and both modes (random value sequences, some with a NaN)."""
     rng = random.Random(0)
     for trial in range(200):
         values = [round(rng.uniform(30, 50), 1) for _ in range(rng.randint(2, 6))]
+        if rng.random() < 0.2:  # a diverged validation: never best, moves nothing
+            values[rng.randrange(1, len(values))] = math.nan
         tol, mode = rng.choice([0.0, 1.0, 2.0, 5.0]), rng.choice(["max", "min"])
         t = make(tmp_path / str(trial), validate=lambda m: {})
         t.best.update(value=values[0], step=0, top=values[0], start_value=values[0])

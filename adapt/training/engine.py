@@ -137,6 +137,8 @@ def replay_best(values: Sequence[tuple[int, float]], mode: str, tolerance: float
     start = float(values[0][1])
     best = {"step": 0, "value": start, "top": start, "start_value": start}
     for step, value in values[1:]:
+        if not math.isfinite(value):
+            continue  # as the trainer: a NaN validation is never best and moves nothing
         if is_better(value, best["top"], start, mode, tolerance):
             best.update(step=int(step), value=float(value))
         best["top"] = float(new_top(value, best["top"], mode))
@@ -821,8 +823,8 @@ class Trainer:
         if self.main:
             key = f"val/{self.conf['best_metric']}"
             rows = read_rows(self.out_dir / "metrics.jsonl")
-            values = [(int(r["step"]), float(r[key])) for r in rows
-                      if key in r and int(r["step"]) <= self.step]  # fmt: skip
+            logged = [r for r in rows if isinstance(r.get(key), numbers.Real)]
+            values = [(int(r["step"]), float(r[key])) for r in logged if r["step"] <= self.step]
             kept = (ckpt.read_pointer(self.out_dir) or {}).get("validated") or {}
             missing = [s for s, _ in values if str(s) not in kept]
             if not values or values[0][0] != 0 or missing:
