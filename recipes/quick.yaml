@@ -61,8 +61,9 @@ train:
   # Keep the later checkpoint when its validation acc_mean is within 6 points of the best so far
   # (and beats the base): 64 validation pairs cannot tell such checkpoints apart. 6 = two paired
   # SE of a step-to-step validation difference (3.3 points, measured on the sweep-v7 fine-tunes'
-  # tuning-object scores scaled to 64 pairs). On those tuning objects 6 instead of 2 (sessions
-  # 4-16) gained +2.0 +- 0.6 points over five fine-tunes (docs/results/checkpoint_selection.md).
+  # tuning-object scores scaled to 64 pairs). On those tuning objects 6 instead of 2 (the value
+  # from 2026-12-13 to session 16) gained +2.0 +- 0.6 points over five fine-tunes
+  # (docs/results/checkpoint_selection.md).
   best_tolerance: 6.0
   # Keep the weights of every validated step (about 50 MB each for OmniGlue / SuperGlue), so
   # that a change of the validation rule can choose among them without training again.
