@@ -33,7 +33,8 @@ train:
   lr_schedule: {type: exp, decay: 0.999991, start: 10000, warmup: 0}
   train_params: all
   val_every: 1000
-  best_tolerance: 2.0         # 50 validation pairs: a later checkpoint within 2 points wins (quick.yaml)
+  best_tolerance: 6.0         # as quick.yaml (two paired SE of a step-to-step difference at 64
+                              # validation pairs; 50 here, so if anything a little more)
   num_workers: 8
 
 sweep:
