@@ -62,7 +62,7 @@ train:
   # (and beats the base): 64 validation pairs cannot tell such checkpoints apart. 6 = two paired
   # SE of a step-to-step validation difference (3.3 points, measured on the sweep-v7 fine-tunes'
   # tuning-object scores scaled to 64 pairs). On those tuning objects 6 instead of 2 (the value
-  # from 2026-12-13 to session 16) gained +2.0 +- 0.6 points over five fine-tunes
+  # from 2026-12-13 to session 16) gained +1.8 +- 0.5 points over six fine-tunes
   # (docs/results/checkpoint_selection.md).
   best_tolerance: 6.0
   # Keep the weights of every validated step (about 50 MB each for OmniGlue / SuperGlue), so
