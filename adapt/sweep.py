@@ -59,6 +59,7 @@ from adapt.evaluation.run import (
     write_json,
 )
 from adapt.recipe import eval_schema, finetune_part, recipe_schema, retarget
+from adapt.training.engine import SELECTION_KEYS
 from adapt.training.metrics_log import validation_history
 from synth.config import merge
 from synth.gt import KeypointLabeler
@@ -84,9 +85,10 @@ RUN_IRRELEVANT = (
     ("train", "keep_validated"),
 )
 
-#: Trainer keys that choose which validated step is ``best``: with ``train.keep_validated`` they
-#: are left out of a fine-tune's identity too, and a change re-chooses among the kept weights.
-RESELECTABLE = ("best_metric", "best_mode", "best_tolerance")
+#: Trainer keys that choose which validated step is ``best`` (the engine's ``SELECTION_KEYS``):
+#: with ``train.keep_validated`` they are left out of a fine-tune's identity too, and a change
+#: re-chooses among the kept weights.
+RESELECTABLE = SELECTION_KEYS
 
 
 #: Keys added to the recipe after fine-tunes were run without them, with the value that gives

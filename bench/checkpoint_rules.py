@@ -38,14 +38,14 @@ from pathlib import Path
 
 import numpy as np
 
-THRESHOLDS = (5, 10, 20)  # degrees; the mean of rot acc at these is the gain's metric
+from adapt.evaluation.operating_point import rotation_hits
+from adapt.training.engine import replay_best
+from adapt.training.metrics_log import read_rows
 
 
 def pair_gain(rot_err: Sequence[float], base_err: Sequence[float]) -> np.ndarray:
-    """Per-pair gain over the base (``N``, in fractions): mean over :data:`THRESHOLDS` of
-    ``[err < t] - [base_err < t]``."""
-    e, b = np.asarray(rot_err, float), np.asarray(base_err, float)
-    return np.mean([(e < t).astype(float) - (b < t) for t in THRESHOLDS], axis=0)
+    """Per-pair gain over the base (``N``, in fractions) in the mean of rot acc@5/10/20."""
+    return rotation_hits(np.asarray(rot_err, float)) - rotation_hits(np.asarray(base_err, float))
 
 
 def metrics_file(scores_file: Path, run: Path) -> Path:
@@ -55,37 +55,19 @@ def metrics_file(scores_file: Path, run: Path) -> Path:
     return beside if beside.is_file() else run / "metrics.jsonl"
 
 
-def validation_pairs(metrics: Path) -> float:
-    """How many pairs the fine-tune validated on (``val/n_pairs`` of its log)."""
-    for line in metrics.read_text().splitlines():
-        row = json.loads(line)
-        if "val/n_pairs" in row:
-            return float(row["val/n_pairs"])
-    raise SystemExit(f"{metrics} logs no validation")
-
-
-def validation_values(metrics: Path) -> dict[int, float]:
-    """``{step: val/acc_mean}`` that the fine-tune logged (step 0 is its base)."""
-    out = {}
-    for line in metrics.read_text().splitlines():
-        row = json.loads(line)
-        if "val/acc_mean" in row:
-            out[int(row["step"])] = float(row["val/acc_mean"])
-    return out
+def validation_log(metrics: Path) -> tuple[dict[int, float], int]:
+    """``{step: val/acc_mean}`` that the fine-tune logged (step 0 is its base) and how many
+    pairs it validated on."""
+    rows = [r for r in read_rows(metrics) if "val/acc_mean" in r]
+    if not rows:
+        raise SystemExit(f"{metrics} logs no validation")
+    values = {int(r["step"]): float(r["val/acc_mean"]) for r in rows}
+    return values, int(round(float(rows[0]["val/n_pairs"])))
 
 
 def engine_rule(values: dict[int, float], tolerance: float) -> int:
-    """The step the training engine keeps (``Trainer._update_best``): a value must beat the
-    best so far, or be within ``tolerance`` of it, and must beat step 0."""
-    start = values[0]
-    best, top = 0, start
-    for step in sorted(s for s in values if s > 0):
-        v = values[step]
-        delta = v - top
-        if (delta > 0 or (tolerance > 0 and delta >= -tolerance)) and v > start:
-            best = step
-        top = max(top, v)
-    return best
+    """The step the training engine keeps (:func:`adapt.training.engine.replay_best`)."""
+    return int(replay_best(sorted(values.items()), "max", tolerance)["step"])
 
 
 def last_rule(values: dict[int, float], unless_below_base: bool) -> int:
@@ -140,8 +122,7 @@ def replay(scores_file: Path) -> dict:
     for name, sc in scores.items():
         if name.startswith("step "):
             gains[int(name.split()[1])] = pair_gain(sc["rot_err"], base)
-    metrics = metrics_file(scores_file, run)
-    values = validation_values(metrics)
+    values, n_val = validation_log(metrics_file(scores_file, run))
     missing = sorted(set(values) - set(gains))
     if missing:
         raise SystemExit(f"{scores_file}: validated steps {missing} have no tuning scores")
@@ -161,7 +142,6 @@ def replay(scores_file: Path) -> dict:
     steps = sorted(gains)
     # the noise of a validation difference between consecutive kept steps, at the validation
     # set's size: the paired SE on the tuning pairs, scaled by sqrt(tuning pairs / val pairs)
-    n_val = int(round(validation_pairs(metrics)))
     step_se = [mean_se(gains[b] - gains[a])[1] * math.sqrt(len(base) / n_val)
                for a, b in zip(steps[:-1], steps[1:])]  # fmt: skip
     return {

@@ -52,7 +52,7 @@ from synth.config import Check, ConfigError, merge
 from . import checkpoint as ckpt
 from . import distributed as dist_utils
 from .loading import make_loader, to_device
-from .metrics_log import MetricsLog, log_scalars, open_tensorboard, read_rows
+from .metrics_log import MetricsLog, log_scalars, open_tensorboard, validation_history
 from .optim import (
     grad_scaler,
     l2sp_anchor,
@@ -821,10 +821,10 @@ class Trainer:
         said = ", ".join(f"{k} {a} -> {b}" for k, (a, b) in changes.items())
         result: Any = None
         if self.main:
-            key = f"val/{self.conf['best_metric']}"
-            rows = read_rows(self.out_dir / "metrics.jsonl")
-            logged = [r for r in rows if isinstance(r.get(key), numbers.Real)]
-            values = [(int(r["step"]), float(r[key])) for r in logged if r["step"] <= self.step]
+            key = self.conf["best_metric"]
+            logged = [h for h in validation_history(self.out_dir) if h["step"] <= self.step]
+            values = [(h["step"], float(h[key])) for h in logged
+                      if isinstance(h.get(key), numbers.Real)]  # fmt: skip
             kept = (ckpt.read_pointer(self.out_dir) or {}).get("validated") or {}
             missing = [s for s, _ in values if str(s) not in kept]
             if not values or values[0][0] != 0 or missing:
@@ -832,7 +832,7 @@ class Trainer:
                     f"{self.out_dir}: the rule that picks best changed ({said}), but "
                     + (f"the weights of validated steps {missing} were not kept "
                        "(train.keep_validated was off)" if missing else
-                       f"metrics.jsonl has no {key} of the starting weights (step 0)")
+                       f"metrics.jsonl has no val/{key} of the starting weights (step 0)")
                     + ", so best cannot be chosen again without training; resume with the "
                     "run's own values, or train afresh into another folder"
                 )  # fmt: skip
