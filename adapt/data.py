@@ -8,10 +8,11 @@ DataLoader worker processes.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -151,6 +152,13 @@ class MatchingPairs(Dataset):
     @property
     def records(self) -> list[PairRecord]:
         return [r for _, r in self.items]
+
+    def select(self, keep: Callable[[PairRecord], bool]) -> MatchingPairs:
+        """The pairs whose record ``keep`` accepts, in their order, with the same features,
+        labels and keypoint cap (an item depends on its own pair alone)."""
+        out = copy.copy(self)
+        out.items = [(root, rec) for root, rec in self.items if keep(rec)]
+        return out
 
     def __len__(self) -> int:
         return len(self.items)

@@ -454,24 +454,55 @@ def _evaluate_cached(
     out: Path,
     progress: bool,
 ) -> tuple[list[dict[str, Any]], dict[str, Any], str]:
-    """Per-pair rows and kept matches of one model, from ``out/evals`` when already computed."""
-    ident = {
+    """Per-pair rows and kept matches of one model, from ``out/evals`` when already computed.
+
+    A pair's outcome depends on the model, the pair and the scoring alone (one pair per batch,
+    a fixed RANSAC seed), so when the test set grows (more ``eval.pairs_per_object``, whose
+    first pairs are the same) only the pairs not evaluated yet are matched.
+    """
+    scoring = {
         # The weights by hash, not by path: a moved sweep folder keeps its cache.
         "model": {k: v for k, v in model.identity.items() if k != "weights"},
-        "test": test_key,
-        "viz": viz_ids,
         "pose": conf["eval"]["pose"],
         "labels": conf["labels"],
     }
-    h = stable_hash(ident, 16)
+    h = stable_hash({**scoring, "test": test_key, "viz": viz_ids}, 16)
+    model_hash = stable_hash(scoring, 16)
     path = out / "evals" / f"{key}.json"
-    if path.is_file():
-        cached = json.loads(path.read_text())
-        if cached.get("key") == h:
-            print(f"  reusing evaluation {path}")
-            return cached["pairs"], cached["viz"], cached["estimator"]
-    result, viz = evaluate_model(model, datasets, conf, progress, keep=viz_ids)
-    write_json(path, {"key": h, "pairs": result.pairs, "viz": viz, "estimator": result.estimator})
+    cached = json.loads(path.read_text()) if path.is_file() else {}
+    if cached.get("key") == h:
+        print(f"  reusing evaluation {path}")
+        if cached.get("scoring") != model_hash:  # written before per-pair reuse existed
+            write_json(path, {**cached, "scoring": model_hash})
+        return cached["pairs"], cached["viz"], cached["estimator"]
+    order = [record_key(r) for d in datasets for r in d.records]
+    rows: dict[str, dict[str, Any]] = {}
+    viz: dict[str, Any] = {}
+    if cached.get("scoring") == model_hash:
+        rows = {row_key(r): r for r in cached["pairs"]}
+        viz = cached["viz"]
+    todo = [k for k in order if k not in rows or (k in viz_ids and k not in viz)]
+    estimator = cached.get("estimator", "")
+    if rows:
+        print(f"  reusing {len(order) - len(todo)} of {len(order)} pairs of {path}")
+    if todo:
+        result, new_viz = evaluate_model(
+            model, datasets, conf, progress, keep=viz_ids, only=todo if rows else None
+        )
+        fresh = json.loads(dump_json({"pairs": result.pairs, "viz": new_viz}))
+        rows.update((row_key(r), r) for r in fresh["pairs"])
+        viz = {**viz, **fresh["viz"]}
+        estimator = result.estimator
+    write_json(
+        path,
+        {
+            "key": h,
+            "scoring": model_hash,
+            "pairs": [rows[k] for k in order],
+            "viz": {k: viz[k] for k in order if k in viz_ids},
+            "estimator": estimator,
+        },
+    )
     cached = json.loads(path.read_text())
     return cached["pairs"], cached["viz"], cached["estimator"]
 

@@ -338,6 +338,34 @@ def test_resolution_from_the_measured_paired_se(swept):
     assert zero["kind"] == "zero-shot" and tuned["kind"] == "fine-tuned"
 
 
+def test_more_test_pairs_evaluate_only_the_new_ones(swept, tmp_path, capsys):
+    meshes, out, cache = swept
+    before = json.loads((out / "results.json").read_text())
+    grown = tmp_path / "grown"
+    shutil.copytree(out, grown)
+    more = ["--pairs-per-object", "2"]
+    capsys.readouterr()
+    assert main(sweep_args(meshes, grown, cache) + more) == 0
+    reused = re.findall(r"reusing (\d+) of (\d+) pairs", capsys.readouterr().out)
+    after = json.loads((grown / "results.json").read_text())
+    n = after["test_pairs"]["n"]
+    assert n > before["test_pairs"]["n"]
+    assert len(reused) == len(after["models"])
+    assert all(0 < int(k) < n and int(total) == n for k, total in reused)
+    for old, new in zip(before["models"], after["models"], strict=True):
+        rows = {(r["subset"], r["pair_id"]): r for r in new["pairs"]}
+        for r in old["pairs"]:  # a pair's outcome does not depend on the others
+            assert rows[(r["subset"], r["pair_id"])] == r
+    # and the grown evaluation is the one a sweep from scratch computes, file for file
+    scratch = tmp_path / "scratch"
+    shutil.copytree(grown, scratch)
+    shutil.rmtree(scratch / "evals")
+    assert main(sweep_args(meshes, scratch, cache) + more) == 0
+    for f in sorted((grown / "evals").iterdir()):
+        assert f.read_text() == (scratch / "evals" / f.name).read_text(), f.name
+    assert (scratch / "table.md").read_text() == (grown / "table.md").read_text()
+
+
 def test_prepare_caches_everything_the_sweep_reads(demo_meshes, tmp_path, capsys):
     meshes = tmp_path / "meshes"
     shutil.copytree(demo_meshes, meshes)

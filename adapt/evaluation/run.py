@@ -28,7 +28,7 @@ import logging
 import math
 import time
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -554,8 +554,10 @@ def evaluate_model(
     conf: dict[str, Any],
     progress: bool = True,
     keep: Sequence[str] = (),
+    only: Collection[str] | None = None,
 ) -> tuple[EvalResult, dict[str, dict[str, Any]]]:
-    """Match and score every test pair; also return the matches of the pairs in ``keep``.
+    """Match and score every test pair (or those whose :func:`pair_key` is in ``only``); also
+    return the matches of the pairs in ``keep``.
 
     Returns the :class:`EvalResult` and ``{pair key: {"points0", "points1", "correct",
     "rot_err"}}`` for the kept pairs (keys: :func:`pair_key`): the predicted matches whose GT
@@ -565,6 +567,9 @@ def evaluate_model(
     from synth.gt import KeypointLabeler
 
     pairs = MatchingPairs(list(datasets), model.features, KeypointLabeler(conf["labels"]))
+    if only is not None:
+        wanted = set(only)
+        pairs = pairs.select(lambda rec: record_key(rec) in wanted)
     pairs.precompute(progress, desc=f"features ({model.name})")
     keep_set = set(keep)
     want = {i for i, r in enumerate(pairs.records) if record_key(r) in keep_set}
