@@ -1,0 +1,87 @@
+"""One sweep's gains on two disjoint parts of its test pairs: a replication of every cell.
+
+A sweep grown from ``K`` to more test pairs per object and subset (``--pairs-per-object``;
+pair ``k`` of an object is the same whatever the count) holds the pairs the smaller sweep
+reported (index < K) and pairs no earlier choice has seen (index >= K). Each fine-tuned
+model's gain in the mean of rot acc@5/10/20 over its zero-shot row is given on both parts and
+on all pairs (points +- paired SE, object-clustered SE in brackets; bold at 2 paired SE).
+
+    .venv/bin/python bench/sweep_halves.py runs/sweep_ycb_v9 --first 20 \\
+        --out docs/results/ycb_sweep_v9/halves.md
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from adapt.evaluation.metrics import clustered_difference, paired_difference
+from adapt.report import label, label_subset, load_results, mean_success_by_pair
+
+
+def pair_index(key: str) -> int:
+    """The per-object index of a pair key ``subset:<mesh_id>/<index>``."""
+    return int(key.rsplit("/", 1)[1])
+
+
+def gain_cell(
+    zero: list[dict[str, Any]], tuned: list[dict[str, Any]], keep: Callable[[str], bool]
+) -> str:
+    """``+G +- SE (object SE)`` of ``tuned - zero`` on the pair keys ``keep`` accepts."""
+    a, b = mean_success_by_pair(zero), mean_success_by_pair(tuned)
+    keys = sorted(k for k in b if keep(k))
+    if not keys:
+        return "n/a"
+    za, tb = [100 * a[k] for k in keys], [100 * b[k] for k in keys]
+    p = paired_difference(za, tb)
+    c = clustered_difference(za, tb, [k.split(":", 1)[1].rsplit("/", 1)[0] for k in keys])
+    text = f"{p['mean']:+.1f} +- {p['se']:.1f} ({c['se']:.1f})"
+    return f"**{text}**" if p["mean"] > 2 * p["se"] else text
+
+
+def halves_table(results: dict[str, Any], first: int) -> list[str]:
+    """Markdown rows ``| model | #train | subset | pairs < first | pairs >= first | all |``."""
+    models = results["models"]
+    zero = {m["matcher"]: m for m in models if m["kind"] == "zero-shot"}
+    lines = [
+        f"| model | #train | subset | pairs 0-{first - 1} | pairs {first}+ | all |",
+        "|---|---:|---|---:|---:|---:|",
+    ]
+    for m in models:
+        if m["kind"] != "fine-tuned" or m["matcher"] not in zero:
+            continue
+        for subset in ("hard", "easy", "all"):
+            z = [p for p in zero[m["matcher"]]["pairs"] if subset in ("all", p["subset"])]
+            t = [p for p in m["pairs"] if subset in ("all", p["subset"])]
+            cells = [
+                gain_cell(z, t, lambda k: pair_index(k) < first),
+                gain_cell(z, t, lambda k: pair_index(k) >= first),
+                gain_cell(z, t, lambda k: True),
+            ]
+            lines.append(
+                f"| {label(m['matcher'])} | {m['instances']} | {label_subset(subset)} | "
+                + " | ".join(cells)
+                + " |"
+            )
+    return lines
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("sweep", help="sweep folder (or its results.json)")
+    ap.add_argument("--first", type=int, required=True, help="pairs per object of the first part")
+    ap.add_argument("--out", help="also write the table here (Markdown)")
+    args = ap.parse_args()
+    results = load_results(args.sweep)
+    text = "\n".join(halves_table(results, args.first)) + "\n"
+    print(text, end="")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
