@@ -447,6 +447,7 @@ def model_key(matcher: str, n: int | None) -> str:
 def _evaluate_cached(
     model: Any,
     key: str,
+    meshes: Path,
     datasets: list[Any],
     conf: dict[str, Any],
     test_key: dict[str, Any],
@@ -457,17 +458,23 @@ def _evaluate_cached(
     """Per-pair rows and kept matches of one model, from ``out/evals`` when already computed.
 
     A pair's outcome depends on the model, the pair and the scoring alone (one pair per batch,
-    a fixed RANSAC seed), so when the test set grows (more ``eval.pairs_per_object``, whose
-    first pairs are the same) only the pairs not evaluated yet are matched.
+    a fixed RANSAC seed), and pair ``k`` of an object is the same for any number of pairs per
+    object; so when the test set grows (more ``eval.pairs_per_object``) only the pairs not
+    evaluated yet are matched.
     """
-    scoring = {
+    ident = {
         # The weights by hash, not by path: a moved sweep folder keeps its cache.
         "model": {k: v for k, v in model.identity.items() if k != "weights"},
         "pose": conf["eval"]["pose"],
         "labels": conf["labels"],
     }
-    h = stable_hash({**scoring, "test": test_key, "viz": viz_ids}, 16)
-    model_hash = stable_hash(scoring, 16)
+    h = stable_hash({**ident, "test": test_key, "viz": viz_ids}, 16)
+    # what a pair key stands for: the meshes and each subset's render settings but the count
+    renders = [
+        {k: v for k, v in d.info["render"].items() if k != "pairs_per_mesh"} for d in datasets
+    ]
+    source = {"meshes": str(meshes.resolve()), "renders": renders}
+    model_hash = stable_hash({**ident, "pairs_from": source}, 16)
     path = out / "evals" / f"{key}.json"
     cached = json.loads(path.read_text()) if path.is_file() else {}
     if cached.get("key") == h:
@@ -758,7 +765,7 @@ def run_sweep(
         if n == 0:
             validate_threshold(model, meshes, plan.val_objects, conf, progress)
         rows, kept, estimator = _evaluate_cached(
-            model, key, datasets, conf, test_key, viz_ids, out, progress
+            model, key, meshes, datasets, conf, test_key, viz_ids, out, progress
         )
         viz[key] = kept
         kind = "baseline" if n is None else ("zero-shot" if n == 0 else "fine-tuned")

@@ -364,6 +364,11 @@ def test_more_test_pairs_evaluate_only_the_new_ones(swept, tmp_path, capsys):
     for f in sorted((grown / "evals").iterdir()):
         assert f.read_text() == (scratch / "evals" / f.name).read_text(), f.name
     assert (scratch / "table.md").read_text() == (grown / "table.md").read_text()
+    # other test pairs under the same keys (another render seed): nothing is reused
+    capsys.readouterr()
+    assert main(sweep_args(meshes, scratch, cache) + ["eval.seed_offset=777"] + more) == 0
+    assert "reusing evaluation" not in (printed := capsys.readouterr().out)
+    assert " pairs of " not in printed
 
 
 def test_prepare_caches_everything_the_sweep_reads(demo_meshes, tmp_path, capsys):
