@@ -13,6 +13,7 @@ on all pairs (points +- paired SE, object-clustered SE in brackets; bold at 2 pa
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -26,11 +27,9 @@ def pair_index(key: str) -> int:
     return int(key.rsplit("/", 1)[1])
 
 
-def gain_cell(
-    zero: list[dict[str, Any]], tuned: list[dict[str, Any]], keep: Callable[[str], bool]
-) -> str:
-    """``+G +- SE (object SE)`` of ``tuned - zero`` on the pair keys ``keep`` accepts."""
-    a, b = mean_success_by_pair(zero), mean_success_by_pair(tuned)
+def gain_cell(a: dict[str, float], b: dict[str, float], keep: Callable[[str], bool]) -> str:
+    """``+G +- SE (object SE)`` of ``b - a`` (per-pair outcomes of
+    :func:`adapt.report.mean_success_by_pair`) on the pair keys ``keep`` accepts."""
     keys = sorted(k for k in b if keep(k))
     if not keys:
         return "n/a"
@@ -44,7 +43,9 @@ def gain_cell(
 def halves_table(results: dict[str, Any], first: int) -> list[str]:
     """Markdown rows ``| model | #train | subset | pairs < first | pairs >= first | all |``."""
     models = results["models"]
-    zero = {m["matcher"]: m for m in models if m["kind"] == "zero-shot"}
+    zero = {
+        m["matcher"]: mean_success_by_pair(m["pairs"]) for m in models if m["kind"] == "zero-shot"
+    }
     lines = [
         f"| model | #train | subset | pairs 0-{first - 1} | pairs {first}+ | all |",
         "|---|---:|---|---:|---:|---:|",
@@ -52,13 +53,16 @@ def halves_table(results: dict[str, Any], first: int) -> list[str]:
     for m in models:
         if m["kind"] != "fine-tuned" or m["matcher"] not in zero:
             continue
+        z, t = zero[m["matcher"]], mean_success_by_pair(m["pairs"])
         for subset in ("hard", "easy", "all"):
-            z = [p for p in zero[m["matcher"]]["pairs"] if subset in ("all", p["subset"])]
-            t = [p for p in m["pairs"] if subset in ("all", p["subset"])]
+
+            def of(k: str, subset: str = subset) -> bool:
+                return subset == "all" or k.startswith(f"{subset}:")
+
             cells = [
-                gain_cell(z, t, lambda k: pair_index(k) < first),
-                gain_cell(z, t, lambda k: pair_index(k) >= first),
-                gain_cell(z, t, lambda k: True),
+                gain_cell(z, t, lambda k, of=of: of(k) and pair_index(k) < first),
+                gain_cell(z, t, lambda k, of=of: of(k) and pair_index(k) >= first),
+                gain_cell(z, t, of),
             ]
             lines.append(
                 f"| {label(m['matcher'])} | {m['instances']} | {label_subset(subset)} | "
@@ -74,7 +78,13 @@ def main() -> int:
     ap.add_argument("--first", type=int, required=True, help="pairs per object of the first part")
     ap.add_argument("--out", help="also write the table here (Markdown)")
     args = ap.parse_args()
-    results = load_results(args.sweep)
+    if args.first < 1:
+        ap.error(f"--first must be at least 1, got {args.first}")
+    try:
+        results = load_results(args.sweep)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"sweep_halves: {e}", file=sys.stderr)
+        return 2
     text = "\n".join(halves_table(results, args.first)) + "\n"
     print(text, end="")
     if args.out:
