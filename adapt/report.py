@@ -6,9 +6,10 @@
   and Easy pose accuracy @5/10/20 deg on the rotation error, the paper's metric), each
   fine-tuned cell with its gain over the same model's zero-shot row (points +- paired standard
   error, and relative gain), the paper's own numbers beside ours (:data:`PAPER_FINETUNE`), the
-  same models' accuracy on max(rotation, translation-direction error), what difference the
-  test set resolves, and the differences between our protocol and the paper's, generated from
-  the configs;
+  same models' accuracy on max(rotation, translation-direction error), the mean gains and the
+  do-no-harm check, the matches behind the poses (precision, recall and correct matches per
+  pair, with their change), what difference the test set resolves, and the differences
+  between our protocol and the paper's, generated from the configs;
 - ``categories.md``: the per-category breakdown (both accuracies);
 - ``results.csv``: one row per model x subset x category with every number and its config
   (columns named by the summary keys: ``acc@T`` rotation, ``acc_max@T`` / ``auc@T`` max error,
@@ -381,6 +382,45 @@ def mean_gains(results: dict[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
+def match_changes(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """The matches behind the poses, per model and subset (and ``all``): pooled match
+    ``precision`` and ``recall`` (%, against the depth labels, at the model's operating point)
+    and ``correct`` matches per pair (mean); for a fine-tuned model also ``change``, the paired
+    difference in correct matches per pair over its zero-shot row, with its ``se``. Models whose
+    pairs have no labels (photos) are left out."""
+    out = []
+    for m in results["models"]:
+        if not m["pairs"] or any(p.get("n_gt") is None for p in m["pairs"]):
+            continue
+        z = _zero_shot(results, m["matcher"]) if m["kind"] == "fine-tuned" else None
+        for subset in [*_subsets(results), "all"]:
+            rows = [p for p in m["pairs"] if subset in ("all", p["subset"])]
+            if not rows:
+                continue
+            summ = m["summary"]["all"] if subset == "all" else m["summary"]["subsets"][subset]
+            row: dict[str, Any] = {
+                "model": m["key"],
+                "matcher": m["matcher"],
+                "instances": m["instances"],
+                "subset": subset,
+                "n": len(rows),
+                "precision": summ.get("precision"),
+                "recall": summ.get("recall"),
+                "correct": float(np.mean([p["n_correct"] for p in rows])),
+                "change": None,
+                "se": None,
+            }
+            if z is not None:
+                ref = {row_key(p): p["n_correct"] for p in z["pairs"]}
+                ids = [row_key(p) for p in rows if row_key(p) in ref]
+                mine = {row_key(p): p["n_correct"] for p in rows}
+                d = paired_difference([ref[i] for i in ids], [mine[i] for i in ids])
+                row["change"] = d["mean"]
+                row["se"] = d["se"] if math.isfinite(d["se"]) else None
+            out.append(row)
+    return out
+
+
 def _paper_relative(matcher: str, n: int, subset: str, th: int) -> float | None:
     rows = PAPER_FINETUNE.get(matcher, {})
     if n not in rows or 0 not in rows:
@@ -656,6 +696,7 @@ def table_markdown(results: dict[str, Any]) -> str:
         *_accuracy_table(results, cols, "acc_max"),
         "",
         *_adaptation_lines(results),
+        *_match_lines(results),
         "## What the test set resolves",
         "",
         f"Gains are paired (the same test pairs before and after fine-tuning): the standard "
@@ -790,6 +831,32 @@ def _adaptation_lines(results: dict[str, Any]) -> list[str]:
         lines.append("")
     lines += [adaptation_verdict(contrast), ""]
     return lines
+
+
+def _match_lines(results: dict[str, Any]) -> list[str]:
+    """table.md's section on the matches behind the poses (:func:`match_changes`)."""
+    changes = [c for c in match_changes(results) if c["subset"] != "all"]
+    if not changes:
+        return []
+    lines = [
+        "## Matches behind the poses",
+        "",
+        "Match precision and recall (%) against the depth labels, pooled over the subset's "
+        "pairs, at each model's operating point; correct matches per pair (mean) and, for a "
+        "fine-tuned model, its change over the zero-shot row (+- paired SE over the same "
+        "pairs). Fine-tuning can add correct matches without moving the pose accuracy, where "
+        "the pose estimator already had enough of them.",
+        "",
+        "| model | subset | precision | recall | correct / pair | change |",
+        "|---|---|---:|---:|---:|---|",
+    ]
+    for c in changes:
+        change = "-" if c["change"] is None else f"{_f(c['change'], sign=True)} +- {_f(c['se'])}"
+        lines.append(
+            f"| {c['model']} | {label_subset(c['subset'])} | {_f(c['precision'])} | "
+            f"{_f(c['recall'])} | {_f(c['correct'])} | {change} |"
+        )
+    return lines + [""]
 
 
 def label_subset(s: str) -> str:

@@ -453,6 +453,54 @@ def test_report_says_which_matcher_adapts_more(swept, tmp_path):
     assert g["gain"] == pytest.approx(-12.5) and g["below_zero_shot"] == [5, 10, 20]
 
 
+def test_report_shows_the_matches_behind_the_poses(swept):
+    """The Matches table, recomputed from the per-pair rows; a made-up fine-tune that adds 2
+    correct matches on every other pair changes them by +1 +- the paired SE."""
+    from adapt.report import match_changes, table_markdown
+
+    _, out, _ = swept
+    results = json.loads((out / "results.json").read_text())
+    models = {m["key"]: m for m in results["models"]}
+    body = _markdown_table((out / "table.md").read_text(), "| model | subset | precision |")[1:]
+    assert {(r[0], r[1]) for r in body} == {(k, s) for k in models for s in ("Hard", "Easy")}
+    for key, subset, precision, recall, correct, change in body:
+        m = models[key]
+        rows = [p for p in m["pairs"] if p["subset"] == subset.lower()]
+        n_corr = sum(p["n_correct"] for p in rows)
+        assert float(precision) == pytest.approx(
+            100 * n_corr / sum(p["n_predicted"] for p in rows), abs=0.05)  # fmt: skip
+        assert float(recall) == pytest.approx(100 * n_corr / sum(p["n_gt"] for p in rows), abs=0.05)
+        assert float(correct) == pytest.approx(n_corr / len(rows), abs=0.05)
+        if m["kind"] != "fine-tuned":
+            assert change == "-"
+            continue
+        zero = {p["pair_id"]: p["n_correct"] for p in models["lightglue-n0"]["pairs"]
+                if p["subset"] == subset.lower()}  # fmt: skip
+        d = paired_difference([zero[p["pair_id"]] for p in rows], [p["n_correct"] for p in rows])
+        assert change == f"{d['mean']:+.1f} +- {d['se']:.1f}"
+
+    template = models["lightglue-n0"]
+    n = 40
+    fake = []
+    for k, correct in ((0, [5] * n), (1, [5 + 2 * (i % 2) for i in range(n)])):
+        rows = [{**r, "n_correct": c, "n_gt": 10} for r, c in zip(_fake_rows([True] * n), correct)]
+        fake.append({**template, "key": f"omniglue-n{k}", "matcher": "omniglue", "instances": k,
+                     "kind": "zero-shot" if k == 0 else "fine-tuned", "pairs": rows,
+                     "summary": summarise(restore_pairs(rows))})  # fmt: skip
+    unlabelled = [{**r, "n_gt": None} for r in fake[1]["pairs"]]
+    fake.append({**fake[1], "key": "photos", "pairs": unlabelled})
+    results["models"] = fake
+    by = {(c["model"], c["subset"]): c for c in match_changes(results)}
+    assert not any(model == "photos" for model, _ in by)  # no labels, no match numbers
+    c = by[("omniglue-n1", "easy")]
+    assert c["change"] == pytest.approx(1.0) and c["correct"] == pytest.approx(6.0)
+    assert c["se"] == pytest.approx(np.std([2.0 * (i % 2) for i in range(n)], ddof=1) / np.sqrt(n))
+    assert c["precision"] == pytest.approx(60.0) and by[("omniglue-n0", "easy")]["change"] is None
+    assert f"| omniglue-n1 | Easy | 60.0 | 60.0 | 6.0 | +1.0 +- {c['se']:.1f} |" in (
+        table_markdown({**results, "models": fake[:2]})
+    )
+
+
 def test_one_fine_tune_folder_is_trained_by_one_process_at_a_time(tmp_path):
     from adapt.sweep import training_lock
 
