@@ -66,12 +66,17 @@ def test_evaluate_from_python_equals_the_cli(trained, meshes, tmp_path, monkeypa
     # one picture per subset, showing the outcome that results.json scores
     assert sorted(p.name for p in (tmp_path / "py" / "matches").iterdir()) == [
         "easy_01.png", "hard_01.png"]  # fmt: skip
-    rot = {(r["subset"], r["pair_id"]): r["rot_err"] for r in res["pairs"]}
+    rows = {(r["subset"], r["pair_id"]): r for r in res["pairs"]}
     assert len(drawn) == 2
     for subset, label, n, inliers, rot_err in drawn:
-        expected = rot[(subset, label.split(" ")[0])]
+        row = rows[(subset, label.split(" ")[0])]
+        expected = row["rot_err"]
         assert rot_err == (np.inf if expected is None else pytest.approx(expected))
-        assert inliers is None or (len(inliers) == n and inliers.sum() <= n)
+        assert n == row["n_matches"]
+        if inliers is None:  # no pose, no inliers
+            assert expected is None
+        else:
+            assert len(inliers) == n and int(inliers.sum()) == row["n_inliers"]
 
 
 def test_match_command_draws_inliers(trained, tmp_path, capsys):

@@ -363,7 +363,9 @@ def test_each_checkpoint_is_validated_at_its_own_operating_point(finished, meshe
     val = {r["step"]: r for r in rows if "val/acc_mean" in r}
     assert set(val) == {0, 2, 4}
     assert val[best["step"]]["val/threshold"] == op["match_threshold"]
-    assert val[best["step"]]["val/acc_mean"] == pytest.approx(max(op["acc_mean"].values()))
+    # the score at the chosen threshold (the rule may take a lower one than the best score's)
+    chosen = op["acc_mean"][str(float(op["match_threshold"]))]
+    assert val[best["step"]]["val/acc_mean"] == pytest.approx(chosen)
 
     conf = tiny_conf(tmp)  # the same cache: nothing is rendered again
     conf["eval"]["val_threshold"] = "model"
@@ -374,8 +376,11 @@ def test_each_checkpoint_is_validated_at_its_own_operating_point(finished, meshe
     start = next(r for r in rows if r["step"] == 0 and "val/acc_mean" in r)
     assert "val/threshold" not in start
     fixed_card = json.loads((tmp_path / "fixed" / "card.json").read_text())
-    grid = fixed_card["operating_point"]["acc_mean"]  # the start is kept or beaten: compare
+    # the kept step's validation ran at the matcher's own threshold, which the card's grid
+    # (scored on the same pairs for the kept weights) holds
+    grid = fixed_card["operating_point"]["acc_mean"]
     th = str(float(fixed.model.conf["filter_threshold"]))
-    if fixed_card["best"]["step"] == 0 and th in grid:
-        assert start["val/acc_mean"] == pytest.approx(grid[th])
+    assert th in grid
+    kept = next(r for r in rows if r["step"] == fixed_card["best"]["step"] and "val/acc_mean" in r)
+    assert kept["val/acc_mean"] == pytest.approx(grid[th])
     assert fixed_card["protocol"]["operating_point"]["match_threshold"] == float(th)

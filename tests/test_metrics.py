@@ -139,17 +139,23 @@ def test_too_few_matches_and_nonfinite_rows():
         est.estimate(k0, k1[:10], K0, K1)
 
 
-def test_conf_and_backend_name():
+def test_conf_and_backend_name(monkeypatch):
     est = PoseEstimator({"backend": "opencv"})
     assert est.backend_name == f"opencv-{cv2.__version__} USAC_MAGSAC"
-    assert PoseEstimator().backend_name.startswith("poselib-" if poselib_available() else "opencv-")
+    # the default does not depend on what is installed; "auto" does
+    assert PoseEstimator().backend_name == est.backend_name
+    auto = PoseEstimator({"backend": "auto"}).backend_name
+    assert auto.startswith("poselib-" if poselib_available() else "opencv-")
     with pytest.raises(ConfigError):
         PoseEstimator({"ransac_threshold": 1.0})
     with pytest.raises(ValueError):
         PoseEstimator({"backend": "magic"})
-    if not poselib_available():
-        with pytest.raises(ImportError):
-            PoseEstimator({"backend": "poselib"})
+    import adapt.evaluation.pose as pose
+
+    monkeypatch.setattr(pose, "poselib_available", lambda: False)
+    with pytest.raises(ImportError, match="poselib is not importable"):
+        PoseEstimator({"backend": "poselib"})
+    assert PoseEstimator({"backend": "auto"}).backend_name.startswith("opencv-")
 
 
 def test_plain_background_degeneracy_is_counted():

@@ -45,8 +45,14 @@ def _built(case: str):
 
 
 def build(case: str):
-    """A fresh copy of the case's matcher (built once: LightGlue loads its weights once)."""
+    """A fresh copy of the case's matcher (built once: LightGlue loads its weights once).
+
+    The untrained OmniGlue / SuperGlue score every pair below their default threshold (0.2), so
+    they run at 0 (every mutual best candidate is a match): the checks on matches then have
+    matches to check."""
     model = copy.deepcopy(_built(case))
+    if CASES[case][0] in SINKHORN:
+        model.set_filter_threshold(0.0)
     return model.train() if CASES[case][2] == "train" else model.eval()
 
 
@@ -112,7 +118,9 @@ def test_shapes_and_marginals(case):
     # matches are mutual
     m0, m1 = out["matches0"][0], out["matches1"][0]
     valid = m0 >= 0
+    assert valid.sum() >= 10
     assert (m1[m0[valid]] == torch.nonzero(valid).squeeze(-1)).all()
+    assert (m1 >= 0).sum() == valid.sum()
     p = out["log_assignment"][0].exp()
     rows, cols = p[:n].sum(1), p[:, :m].sum(0)
     if CASES[case][0] in SINKHORN:  # optimal transport: every real keypoint has unit mass
@@ -403,6 +411,8 @@ def test_cpu_bf16_autocast_trains(name):
     conf = {} if name == "lightglue" else TINY
     torch.manual_seed(0)
     model = get_matcher(name, conf).train()
+    if name in SINKHORN:
+        model.set_filter_threshold(0.0)  # untrained: no match above the default 0.2 (see build)
     data = collate([pair(13, 40, 30), pair(14, 30, 40)])
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out, loss, grads = _loss_and_grads(model, data)
@@ -416,8 +426,9 @@ def test_cpu_bf16_autocast_trains(name):
     # CPU bf16 kernels round differently by CPU: lightglue's cosine was 0.996 where first
     # measured and is 0.988 on an AMD EPYC (every layer group alike there, 0.980-0.989)
     assert torch.nn.functional.cosine_similarity(grads, ref_grads, dim=0) > 0.98
+    assert (ref["matches0"] >= 0).sum() >= 10
     agree = (out["matches0"] == ref["matches0"]).float().mean()
-    assert agree > 0.9  # as on CUDA; the untrained TINY models match nothing in either precision
+    assert agree > 0.9  # as on CUDA
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
@@ -433,6 +444,7 @@ def test_cuda_autocast(case, dtype):
     loss.backward()
     assert torch.isfinite(loss)
     ref = build(case).cuda()(data)
+    assert (ref["matches0"] >= 0).sum() >= 10
     agree = (out["matches0"] == ref["matches0"]).float().mean()
     assert agree > 0.9
 

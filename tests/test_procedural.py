@@ -37,7 +37,7 @@ def test_texture_has_many_corners_and_no_flat_areas():
     assert windows.std(axis=(1, 3)).max(axis=-1).min() > 5.0
     # Deterministic per generator state, different across seeds.
     assert (P.procedural_texture(np.random.default_rng(0), 512) == tex).all()
-    assert (P.procedural_texture(np.random.default_rng(1), 64) != tex[:64, :64]).any()
+    assert (P.procedural_texture(np.random.default_rng(1), 512) != tex).mean() > 0.5
 
 
 @pytest.mark.parametrize("name", sorted(SHAPES))
