@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from adapt.evaluation.metrics import clustered_difference, paired_difference
-from adapt.report import label, label_subset, load_results, mean_success_by_pair
+from adapt.report import check_protocols, label, label_subset, load_results, mean_success_by_pair
 
 
 def pair_index(key: str) -> int:
@@ -29,8 +29,9 @@ def pair_index(key: str) -> int:
 
 def gain_cell(a: dict[str, float], b: dict[str, float], keep: Callable[[str], bool]) -> str:
     """``+G +- SE (object SE)`` of ``b - a`` (per-pair outcomes of
-    :func:`adapt.report.mean_success_by_pair`) on the pair keys ``keep`` accepts."""
-    keys = sorted(k for k in b if keep(k))
+    :func:`adapt.report.mean_success_by_pair`) on the pair keys both have and ``keep``
+    accepts."""
+    keys = sorted(k for k in b if k in a and keep(k))
     if not keys:
         return "n/a"
     za, tb = [100 * a[k] for k in keys], [100 * b[k] for k in keys]
@@ -41,7 +42,12 @@ def gain_cell(a: dict[str, float], b: dict[str, float], keep: Callable[[str], bo
 
 
 def halves_table(results: dict[str, Any], first: int) -> list[str]:
-    """Markdown rows ``| model | #train | subset | pairs < first | pairs >= first | all |``."""
+    """Markdown rows ``| model | #train | subset | pairs < first | pairs >= first | all |``.
+
+    Raises:
+        ProtocolMismatch: as the sweep's report does, for rows scored differently.
+    """
+    check_protocols(results)
     models = results["models"]
     zero = {
         m["matcher"]: mean_success_by_pair(m["pairs"]) for m in models if m["kind"] == "zero-shot"
@@ -82,10 +88,10 @@ def main() -> int:
         ap.error(f"--first must be at least 1, got {args.first}")
     try:
         results = load_results(args.sweep)
-    except (FileNotFoundError, ValueError) as e:
+        text = "\n".join(halves_table(results, args.first)) + "\n"
+    except (FileNotFoundError, ValueError) as e:  # ProtocolMismatch is a ValueError
         print(f"sweep_halves: {e}", file=sys.stderr)
         return 2
-    text = "\n".join(halves_table(results, args.first)) + "\n"
     print(text, end="")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -235,13 +235,24 @@ def replay(args: argparse.Namespace) -> int:
     grids = {}
     for item in args.grid:
         name, _, values = item.partition("=")
-        grids[name] = [float(x) for x in values.split(",")]
-    per_model = {}
-    scored: list[float] = []
-    for p in files:
-        payload = json.loads(p.read_text())
-        scored = payload["grid"]
-        per_model[p.stem] = replay_model(payload, grids, args.configs, args.draws, args.seed)
+        # the rules read a grid from its lowest threshold up (lowest_within_se, "fixed")
+        grids[name] = sorted(float(x) for x in values.split(","))
+    payloads = {p.stem: json.loads(p.read_text()) for p in files}
+    scored = [float(t) for t in next(iter(payloads.values()))["grid"]]
+    for name, payload in payloads.items():
+        if [float(t) for t in payload["grid"]] != scored:
+            raise SystemExit(
+                f"{out / name}.json was scored on the grid {payload['grid']}, the others on "
+                f"{scored}; score every model on one grid"
+            )
+    for name, ths in grids.items():
+        missing = [t for t in ths if t not in scored]
+        if missing:
+            raise SystemExit(f"--grid {name}: {missing} not scored (scored: {scored})")
+    per_model = {
+        name: replay_model(payload, grids, args.configs, args.draws, args.seed)
+        for name, payload in payloads.items()
+    }
     lines = [
         "Mean rot acc@5/10/20 (%) on all the tuning objects' pairs, per scored threshold:",
         "",

@@ -108,6 +108,30 @@ def test_replay_scores_the_rules_against_the_held_out_best_of_all_scored_thresho
     assert cfg["high / acc, ties high (to session 9)"]["regret"] == pytest.approx(50.0)
 
 
+def test_replay_reads_a_grid_in_any_order_and_refuses_models_on_other_grids(tmp_path, monkeypatch):
+    import json
+
+    import threshold_rule
+
+    def replay(*grid: str) -> dict:
+        argv = ["threshold_rule.py", "replay", "--out", str(tmp_path), "--configs", "2x4",
+                "--draws", "20", *(a for g in grid for a in ("--grid", g))]  # fmt: skip
+        monkeypatch.setattr(sys, "argv", argv)
+        assert threshold_rule.main() == 0
+        return json.loads((tmp_path / "replay.json").read_text())
+
+    for name, acc in (("omniglue-n0", (0.5, 0.75, 0.25)), ("omniglue-n10", (0.25, 0.5, 0.75))):
+        (tmp_path / f"{name}.json").write_text(json.dumps(_payload(6, 4, acc)))
+    # "fixed at the grid's lowest" and the within-SE rules read the grid from its lowest value
+    assert replay("g=0.3,0.01,0.1") == replay("g=0.01,0.1,0.3")
+    with pytest.raises(SystemExit, match="not scored"):
+        replay("g=0.01,0.2")
+    other = {**_payload(6, 4, (0.5, 0.75, 0.25)), "grid": [0.01, 0.1, 0.2]}
+    (tmp_path / "superglue-n0.json").write_text(json.dumps(other))
+    with pytest.raises(SystemExit, match="superglue-n0.json was scored on the grid"):
+        replay("g=0.01,0.1")
+
+
 def test_model_names_of_bases_and_fine_tune_folders(tmp_path):
     assert model_name("omniglue") == "omniglue-n0"
     run = tmp_path / "superglue-n30-b2e9efff"
