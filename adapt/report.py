@@ -387,10 +387,10 @@ def match_changes(results: dict[str, Any]) -> list[dict[str, Any]]:
     ``precision`` and ``recall`` (%, against the depth labels, at the model's operating point)
     and ``correct`` matches per pair (mean); for a fine-tuned model also ``change``, the paired
     difference in correct matches per pair over its zero-shot row, with its ``se``. Models whose
-    pairs have no labels (photos) are left out."""
+    pairs have no labels (photos: ``n_gt`` 0 on every pair) are left out."""
     out = []
     for m in results["models"]:
-        if not m["pairs"] or any(p.get("n_gt") is None for p in m["pairs"]):
+        if not any(p.get("n_gt") for p in m["pairs"]):
             continue
         z = _zero_shot(results, m["matcher"]) if m["kind"] == "fine-tuned" else None
         for subset in [*_subsets(results), "all"]:

@@ -487,7 +487,8 @@ def test_report_shows_the_matches_behind_the_poses(swept):
         fake.append({**template, "key": f"omniglue-n{k}", "matcher": "omniglue", "instances": k,
                      "kind": "zero-shot" if k == 0 else "fine-tuned", "pairs": rows,
                      "summary": summarise(restore_pairs(rows))})  # fmt: skip
-    unlabelled = [{**r, "n_gt": None} for r in fake[1]["pairs"]]
+    # as adapt/evaluation/photos.py writes pairs without depth
+    unlabelled = [{**r, "n_predicted": 0, "n_correct": 0, "n_gt": 0} for r in fake[1]["pairs"]]
     fake.append({**fake[1], "key": "photos", "pairs": unlabelled})
     results["models"] = fake
     by = {(c["model"], c["subset"]): c for c in match_changes(results)}

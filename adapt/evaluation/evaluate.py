@@ -20,10 +20,10 @@ from torch import Tensor
 from adapt.evaluation.metrics import (
     match_precision_recall,
     mnn_match,
+    near_identity_count,
     pose_accuracy,
     pose_auc,
     pose_error_deg,
-    rotation_error_deg,
 )
 from adapt.evaluation.pose import PoseEstimator, PoseResult
 from synth.cameras import BASELINES
@@ -142,7 +142,7 @@ def pose_outcome(pose: PoseResult | None, T_1_0: np.ndarray, n_matches: int) -> 
         "trans_err": err["trans"],
         "max_err": err["max"],
         "failed": pose is None,
-        "near_identity": R is not None and rotation_error_deg(R, np.eye(3)) < 1.0,
+        "near_identity": near_identity_count([R]) == 1,  # within 1 deg, as the count says
         "n_matches": n_matches,
         "n_inliers": 0 if pose is None else int(pose.n_inliers),
     }
