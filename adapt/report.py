@@ -844,8 +844,8 @@ def _match_lines(results: dict[str, Any]) -> list[str]:
         "Match precision and recall (%) against the depth labels, pooled over the subset's "
         "pairs, at each model's operating point; correct matches per pair (mean) and, for a "
         "fine-tuned model, its change over the zero-shot row (+- paired SE over the same "
-        "pairs). Fine-tuning can add correct matches without moving the pose accuracy, where "
-        "the pose estimator already had enough of them.",
+        "pairs). More correct matches need not move the pose accuracy: compare these with the "
+        "gains above.",
         "",
         "| model | subset | precision | recall | correct / pair | change |",
         "|---|---|---:|---:|---:|---|",
