@@ -331,7 +331,8 @@ def mean_success_by_pair(rows: list[dict[str, Any]]) -> dict[str, float]:
     return {k: float(np.mean([b[k] for b in by])) for k in by[0]} if by else {}
 
 
-def _object_of(key: str) -> str:
+def object_of(key: str) -> str:
+    """The object (mesh id) of a pair key ``subset:<mesh_id>/<index>``."""
     return key.split(":", 1)[-1].rsplit("/", 1)[0]
 
 
@@ -355,7 +356,7 @@ def mean_gains(results: dict[str, Any]) -> list[dict[str, Any]]:
                 continue
             pa, pb = [a[i] for i in ids], [b[i] for i in ids]
             d = paired_difference(pa, pb)
-            c = clustered_difference(pa, pb, [_object_of(i) for i in ids])
+            c = clustered_difference(pa, pb, [object_of(i) for i in ids])
             z_mean = 100.0 * float(np.mean(pa))
             se = 100.0 * d["se"] if math.isfinite(d["se"]) else None
             below = [
@@ -393,6 +394,7 @@ def match_changes(results: dict[str, Any]) -> list[dict[str, Any]]:
         if not any(p.get("n_gt") for p in m["pairs"]):
             continue
         z = _zero_shot(results, m["matcher"]) if m["kind"] == "fine-tuned" else None
+        ref = None if z is None else {row_key(p): p["n_correct"] for p in z["pairs"]}
         for subset in [*_subsets(results), "all"]:
             rows = [p for p in m["pairs"] if subset in ("all", p["subset"])]
             if not rows:
@@ -410,10 +412,9 @@ def match_changes(results: dict[str, Any]) -> list[dict[str, Any]]:
                 "change": None,
                 "se": None,
             }
-            if z is not None:
-                ref = {row_key(p): p["n_correct"] for p in z["pairs"]}
-                ids = [row_key(p) for p in rows if row_key(p) in ref]
+            if ref is not None:
                 mine = {row_key(p): p["n_correct"] for p in rows}
+                ids = [k for k in mine if k in ref]
                 d = paired_difference([ref[i] for i in ids], [mine[i] for i in ids])
                 row["change"] = d["mean"]
                 row["se"] = d["se"] if math.isfinite(d["se"]) else None

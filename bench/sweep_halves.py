@@ -19,7 +19,14 @@ from pathlib import Path
 from typing import Any
 
 from adapt.evaluation.metrics import clustered_difference, paired_difference
-from adapt.report import check_protocols, label, label_subset, load_results, mean_success_by_pair
+from adapt.report import (
+    check_protocols,
+    label,
+    label_subset,
+    load_results,
+    mean_success_by_pair,
+    object_of,
+)
 
 
 def pair_index(key: str) -> int:
@@ -36,7 +43,7 @@ def gain_cell(a: dict[str, float], b: dict[str, float], keep: Callable[[str], bo
         return "n/a"
     za, tb = [100 * a[k] for k in keys], [100 * b[k] for k in keys]
     p = paired_difference(za, tb)
-    c = clustered_difference(za, tb, [k.split(":", 1)[1].rsplit("/", 1)[0] for k in keys])
+    c = clustered_difference(za, tb, [object_of(k) for k in keys])
     text = f"{p['mean']:+.1f} +- {p['se']:.1f} ({c['se']:.1f})"
     return f"**{text}**" if p["mean"] > 2 * p["se"] else text
 
