@@ -1,0 +1,214 @@
+"""A sweep's fine-tune trained again with a few recipe overrides, scored beside the original on
+the sweep's tuning objects (not a test; one fine-tune plus two scorings, ~50 min on one core).
+
+For a hypothesis about one recipe value. The variant starts from the original's card recipe
+with only the overrides changed: same base, training and validation objects, steps and seed,
+so the two runs differ by the overrides alone. Both are scored on the split's *tuning* objects
+(never its test or validation objects) at ``--pairs`` test-style pairs per object and subset:
+
+- at each model's own card threshold (chosen on its validation objects, what ``adapt eval``
+  uses), and at one common threshold (``--common``), so that a change in the scores' scale
+  cannot hide behind the threshold;
+- per subset: rotation acc@5/10/20 and the variant's paired change ± SE; pooled match precision
+  against the depth labels, correct matches per pair and its paired change ± SE.
+
+Finished fine-tunes and scorings are reused, so an interrupted run continues where it stopped.
+
+    .venv/bin/python bench/finetune_variant.py --meshes ../shared/meshes/ycb \\
+        --run runs/sweep_ycb_v8/runs/omniglue-n10-9cfe6012 \\
+        --split runs/sweep_ycb_v8/results.json --out runs/variant_nll025 \\
+        matcher.loss.nll_balancing=0.25
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from adapt.evaluation.evaluate import THRESHOLDS  # noqa: E402
+from adapt.evaluation.metrics import paired_difference  # noqa: E402
+from adapt.recipe import recipe_checks, recipe_schema  # noqa: E402
+from adapt.report import paired_gain  # noqa: E402
+from synth.config import check_values, deep_update, merge, parse_overrides  # noqa: E402
+
+#: per-pair fields kept from a scoring (enough for every number this script prints)
+ROW_FIELDS = ("mesh_id", "pair_id", "subset", "rot_err", "n_matches", "n_correct")
+
+
+def variant_conf(card: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """The original run's recipe (its card's ``recipe``) with ``overrides`` (``key=value``),
+    checked as every recipe is (an unknown key or a bad value fails here, before training)."""
+    conf = deep_update(copy.deepcopy(card["recipe"]), parse_overrides(overrides))
+    return check_values(merge(recipe_schema(), conf), recipe_checks())
+
+
+def train_variant(meshes: str, conf: dict[str, Any], folder: Path, progress: bool) -> None:
+    """Fine-tune ``conf`` into ``folder``, resuming a partial run; a finished one is kept."""
+    from adapt.finetuning import FinetuneJob
+    from adapt.sweep import run_state
+
+    state = run_state(folder, conf)
+    if state == "finished":
+        print(f"reusing the finished fine-tune {folder}", flush=True)
+        return
+    print(f"fine-tuning into {folder}" + (" (resuming)" if state == "partial" else ""), flush=True)
+    job = FinetuneJob(meshes, conf, folder, resume=state == "partial", progress=progress)
+    job.prepare()
+    job.fit()
+
+
+def card_threshold(folder: Path) -> float:
+    """The match threshold a checkpoint folder's card chose on its validation objects."""
+    card = json.loads((folder / "card.json").read_text())
+    point = card.get("operating_point") or {}
+    if "match_threshold" not in point:
+        raise SystemExit(f"{folder}/card.json has no chosen operating point; finish the run")
+    return float(point["match_threshold"])
+
+
+def scored_rows(scorer: Any, sets: list, folder: Path, grid: list[float], path: Path) -> dict:
+    """``{str(threshold): rows}`` of the checkpoint ``folder`` on ``sets``, cached in ``path``."""
+    if path.is_file():
+        cached = json.loads(path.read_text())
+        if cached["model"] == str(folder) and all(str(t) in cached["rows"] for t in grid):
+            return cached["rows"]
+    results = scorer.grid(str(folder), sets, grid, folder.name)
+    rows = {
+        str(t): [{k: r[k] for k in ROW_FIELDS} for r in res.pairs] for t, res in results.items()
+    }
+    path.write_text(json.dumps({"model": str(folder), "rows": rows}))
+    return rows
+
+
+def match_summary(ref: list[dict], rows: list[dict]) -> dict[str, float]:
+    """Pooled precision (%) of both row sets, correct matches per pair and the paired change of
+    the latter (± SE) on the pairs both have."""
+    key = {(r["subset"], r["pair_id"]): r for r in ref}
+    both = [
+        (key[(r["subset"], r["pair_id"])], r) for r in rows if (r["subset"], r["pair_id"]) in key
+    ]
+
+    def precision(rs: list[dict]) -> float:
+        matches = sum(r["n_matches"] for r in rs)
+        return 100.0 * sum(r["n_correct"] for r in rs) / matches if matches else math.nan
+
+    d = paired_difference([a["n_correct"] for a, _ in both], [b["n_correct"] for _, b in both])
+    return {
+        "precision_ref": precision([a for a, _ in both]),
+        "precision": precision([b for _, b in both]),
+        "correct_ref": float(np.mean([a["n_correct"] for a, _ in both])),
+        "correct": float(np.mean([b["n_correct"] for _, b in both])),
+        "correct_change": d["mean"],
+        "correct_se": d["se"],
+    }
+
+
+def _change(mean: float, se: float | None) -> str:
+    """``+1.2 ± 0.3``; ``+1.2 ± n/a`` where one pair gives no SE."""
+    spread = "n/a" if se is None or not math.isfinite(se) else f"{se:.1f}"
+    return f"{mean:+.1f} ± {spread}"
+
+
+def comparison_lines(ref: list[dict], rows: list[dict], names: tuple[str, str]) -> list[str]:
+    """A markdown table: per subset, acc@5/10/20 (reference -> variant, change ± SE) and the
+    match numbers of :func:`match_summary`."""
+    lines = [
+        f"| subset | pairs | acc@{THRESHOLDS[0]:g}/{THRESHOLDS[1]:g}/{THRESHOLDS[2]:g}, "
+        f"{names[0]} | {names[1]} | change ± SE @{THRESHOLDS[0]:g} / @{THRESHOLDS[1]:g} / "
+        f"@{THRESHOLDS[2]:g} | precision | correct / pair (change ± SE) |",
+        "|---|---:|---|---|---|---|---|",
+    ]
+    for subset in sorted({r["subset"] for r in ref}) + ["all"]:
+        a = [r for r in ref if subset in ("all", r["subset"])]
+        b = [r for r in rows if subset in ("all", r["subset"])]
+        gains = [paired_gain(a, b, t) for t in THRESHOLDS]
+        m = match_summary(a, b)
+        lines.append(
+            f"| {subset} | {gains[0]['n']} | "
+            + " / ".join(f"{g['acc_ref']:.1f}" for g in gains)
+            + " | "
+            + " / ".join(f"{g['acc']:.1f}" for g in gains)
+            + " | "
+            + " / ".join(_change(g["gain"], g["se"]) for g in gains)
+            + f" | {m['precision_ref']:.1f} → {m['precision']:.1f} % | "
+            f"{m['correct_ref']:.1f} → {m['correct']:.1f} "
+            f"({_change(m['correct_change'], m['correct_se'])}) |"
+        )
+    return lines
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--meshes", required=True)
+    ap.add_argument("--run", required=True, help="the original fine-tune folder (its card.json)")
+    ap.add_argument("--split", required=True, help="the sweep's results.json (its 'split')")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--recipe", default="quick", help="the recipe whose test renders score both")
+    ap.add_argument("--pairs", type=int, default=16, help="per tuning object and subset")
+    ap.add_argument("--common", type=float, default=0.2, help="the common match threshold")
+    ap.add_argument("--progress", action="store_true", help="training progress bar")
+    ap.add_argument("overrides", nargs="+", help="key=value: what the variant changes")
+    args = ap.parse_args()
+
+    from checkpoint_scores import GridScorer
+
+    run, out = Path(args.run), Path(args.out)
+    split = json.loads(Path(args.split).read_text())["split"]
+    tuning = split.get("tune") or []
+    if not tuning:
+        raise SystemExit(f"{args.split} records no tuning objects")
+    card = json.loads((run / "card.json").read_text())
+    conf = variant_conf(card, args.overrides)
+    used = set(conf["data"]["train_ids"] or []) | set(conf["data"]["val_ids"] or [])
+    if used & set(tuning) or set(tuning) & set(split["test"]):
+        raise SystemExit("the tuning objects overlap the training, validation or test objects")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "overrides.json").write_text(json.dumps({"run": str(run), "overrides": args.overrides}))
+    variant = out / "finetune"
+    train_variant(args.meshes, conf, variant, args.progress)
+
+    scorer = GridScorer(args.recipe, args.meshes, args.pairs)
+    sets = scorer.test_sets(tuning)
+    own = {"original": card_threshold(run), "variant": card_threshold(variant)}
+    grid = sorted({own["original"], own["variant"], args.common})
+    rows = {
+        "original": scored_rows(scorer, sets, run, grid, out / "scores_original.json"),
+        "variant": scored_rows(scorer, sets, variant, grid, out / "scores_variant.json"),
+    }
+    names = ("original", "variant")
+    text = [
+        f"# {run.name} and its variant {' '.join(args.overrides)}",
+        "",
+        f"Scored on {len(tuning)} tuning objects x {args.pairs} pairs per subset "
+        f"({args.recipe} recipe test renders). Changes are variant minus original, paired.",
+        "",
+        f"## Each at its own card threshold (original {own['original']:g}, "
+        f"variant {own['variant']:g})",
+        "",
+        *comparison_lines(
+            rows["original"][str(own["original"])], rows["variant"][str(own["variant"])], names
+        ),
+        "",
+        f"## Both at {args.common:g}",
+        "",
+        *comparison_lines(
+            rows["original"][str(args.common)], rows["variant"][str(args.common)], names
+        ),
+        "",
+    ]
+    (out / "compare.md").write_text("\n".join(text))
+    print("\n".join(text))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,99 @@
+"""bench/finetune_variant.py: a fine-tune's recipe with overrides, and the paired comparison of
+the two models on the same pairs."""
+
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+import copy  # noqa: E402
+
+import pytest  # noqa: E402
+from finetune_variant import (  # noqa: E402
+    comparison_lines,
+    match_summary,
+    scored_rows,
+    variant_conf,
+)
+
+from adapt.recipe import build_config  # noqa: E402
+from synth.config import ConfigError  # noqa: E402
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def test_the_variant_changes_only_the_overrides():
+    card = {"recipe": build_config("quick", ["data.train_ids=[a, b]"], matcher="omniglue")}
+    before = copy.deepcopy(card)
+    conf = variant_conf(card, ["matcher.loss.nll_balancing=0.25", "train.lr=1e-4"])
+    old, new = _flat(card["recipe"]), _flat(conf)
+    changed = {k for k in old | new if old.get(k, "absent") != new.get(k, "absent")}
+    assert changed == {"matcher.loss.nll_balancing", "train.lr"}
+    assert new["matcher.loss.nll_balancing"] == 0.25
+    assert new["train.lr"] == pytest.approx(1e-4)  # a number, as the recipe checks make it
+    assert card == before  # the original's card is not modified
+    with pytest.raises(ConfigError):
+        variant_conf(card, ["train.stepz=10"])  # a typo fails before training
+
+
+def _row(subset, i, rot_err, n_matches, n_correct, obj="a"):
+    return {"mesh_id": obj, "pair_id": f"{obj}/{i:04d}", "subset": subset, "rot_err": rot_err,
+            "n_matches": n_matches, "n_correct": n_correct}  # fmt: skip
+
+
+def test_match_summary_pools_precision_and_pairs_the_correct_counts():
+    ref = [_row("easy", 0, 3.0, 10, 5), _row("easy", 1, 3.0, 30, 15), _row("easy", 2, 3.0, 8, 8)]
+    # pair 2 is missing from the variant: it is left out of both sides
+    new = [_row("easy", 0, 3.0, 10, 9), _row("easy", 1, 3.0, 10, 9)]
+    m = match_summary(ref, new)
+    assert m["precision_ref"] == pytest.approx(100 * 20 / 40)  # pooled, not mean of ratios
+    assert m["precision"] == pytest.approx(90.0)
+    assert (m["correct_ref"], m["correct"]) == (10.0, 9.0)
+    assert m["correct_change"] == pytest.approx(-1.0)  # +4 and -6
+    assert m["correct_se"] == pytest.approx(5.0)  # std([4, -6], ddof=1) / sqrt(2)
+
+
+def test_comparison_gives_each_subset_and_all_pairs():
+    # Easy: the variant turns a 7-deg pose into 2 deg (gains @5 only); Hard: it loses a 4-deg pose
+    ref = [_row("easy", 0, 7.0, 10, 5), _row("easy", 1, 2.0, 10, 5), _row("hard", 0, 4.0, 10, 5)]
+    new = [_row("easy", 0, 2.0, 10, 5), _row("easy", 1, 2.0, 10, 5), _row("hard", 0, None, 0, 0)]
+    lines = comparison_lines(ref, new, ("original", "variant"))
+    assert len(lines) == 2 + 3
+    cells = {line.split(" | ")[0].lstrip("| "): line.split(" | ")[1:] for line in lines[2:]}
+    assert list(cells) == ["easy", "hard", "all"]
+    n, acc_ref, acc, change, precision, correct = cells["easy"]
+    assert (n, acc_ref, acc) == ("2", "50.0 / 100.0 / 100.0", "100.0 / 100.0 / 100.0")
+    assert change.startswith("+50.0 ± 50.0 / +0.0 ± 0.0 / +0.0 ± 0.0")
+    assert precision == "50.0 → 50.0 %"
+    assert correct.startswith("5.0 → 5.0 (+0.0 ± 0.0)")
+    n, acc_ref, acc, change, precision, _ = cells["hard"]
+    assert (n, acc_ref, acc) == ("1", "100.0 / 100.0 / 100.0", "0.0 / 0.0 / 0.0")
+    assert precision == "50.0 → nan %"  # no matches: no precision, not 0 %
+    assert cells["all"][0] == "3"
+
+
+def test_scores_are_cached_per_model_and_grid(tmp_path):
+    calls = []
+
+    class Scorer:
+        def grid(self, spec, sets, grid, name):
+            calls.append(tuple(grid))
+            return {t: SimpleNamespace(pairs=[{**_row("easy", 0, t, 1, 1), "extra": 1}])
+                    for t in grid}  # fmt: skip
+
+    path, folder = tmp_path / "scores.json", tmp_path / "run"
+    rows = scored_rows(Scorer(), [], folder, [0.01, 0.2], path)
+    assert set(rows) == {"0.01", "0.2"} and "extra" not in rows["0.2"][0]
+    assert scored_rows(Scorer(), [], folder, [0.2], path) == {
+        "0.01": rows["0.01"],
+        "0.2": rows["0.2"],
+    }
+    assert len(calls) == 1  # the cached thresholds are reused
+    scored_rows(Scorer(), [], folder, [0.05], path)  # a threshold not scored: scored again
+    scored_rows(Scorer(), [], tmp_path / "other", [0.2], path)  # another model: scored again
+    assert calls == [(0.01, 0.2), (0.05,), (0.2,)]
