@@ -41,7 +41,7 @@ from adapt.report import paired_gain  # noqa: E402
 from synth.config import check_values, deep_update, merge, parse_overrides  # noqa: E402
 
 #: per-pair fields kept from a scoring (enough for every number this script prints)
-ROW_FIELDS = ("mesh_id", "pair_id", "subset", "rot_err", "n_matches", "n_correct")
+ROW_FIELDS = ("mesh_id", "pair_id", "subset", "rot_err", "n_matches", "n_predicted", "n_correct")
 
 
 def variant_conf(card: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
@@ -79,7 +79,9 @@ def scored_rows(scorer: Any, sets: list, folder: Path, grid: list[float], path: 
     """``{str(threshold): rows}`` of the checkpoint ``folder`` on ``sets``, cached in ``path``."""
     if path.is_file():
         cached = json.loads(path.read_text())
-        if cached["model"] == str(folder) and all(str(t) in cached["rows"] for t in grid):
+        fields = set(next(iter(cached["rows"].values()), [{}])[0])
+        scored = all(str(t) in cached["rows"] for t in grid)
+        if cached["model"] == str(folder) and scored and fields >= set(ROW_FIELDS):
             return cached["rows"]
     results = scorer.grid(str(folder), sets, grid, folder.name)
     rows = {
@@ -90,15 +92,16 @@ def scored_rows(scorer: Any, sets: list, folder: Path, grid: list[float], path: 
 
 
 def match_summary(ref: list[dict], rows: list[dict]) -> dict[str, float]:
-    """Pooled precision (%) of both row sets, correct matches per pair and the paired change of
-    the latter (± SE) on the pairs both have."""
+    """Pooled precision (%) of both row sets, as the report pools it (correct matches over the
+    matches whose keypoints have a depth label), correct matches per pair and the paired change
+    of the latter (± SE) on the pairs both have."""
     key = {(r["subset"], r["pair_id"]): r for r in ref}
     both = [
         (key[(r["subset"], r["pair_id"])], r) for r in rows if (r["subset"], r["pair_id"]) in key
     ]
 
     def precision(rs: list[dict]) -> float:
-        matches = sum(r["n_matches"] for r in rs)
+        matches = sum(r["n_predicted"] for r in rs)
         return 100.0 * sum(r["n_correct"] for r in rs) / matches if matches else math.nan
 
     d = paired_difference([a["n_correct"] for a, _ in both], [b["n_correct"] for _, b in both])

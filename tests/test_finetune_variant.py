@@ -7,6 +7,7 @@ from types import SimpleNamespace
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 import copy  # noqa: E402
+import json  # noqa: E402
 
 import pytest  # noqa: E402
 from finetune_variant import (  # noqa: E402
@@ -41,9 +42,11 @@ def test_the_variant_changes_only_the_overrides():
         variant_conf(card, ["train.stepz=10"])  # a typo fails before training
 
 
-def _row(subset, i, rot_err, n_matches, n_correct, obj="a"):
+def _row(subset, i, rot_err, n_predicted, n_correct, obj="a"):
+    # two more matches than labelled ones: matches at unlabelled keypoints count in no precision
     return {"mesh_id": obj, "pair_id": f"{obj}/{i:04d}", "subset": subset, "rot_err": rot_err,
-            "n_matches": n_matches, "n_correct": n_correct}  # fmt: skip
+            "n_matches": n_predicted + 2, "n_predicted": n_predicted,
+            "n_correct": n_correct}  # fmt: skip
 
 
 def test_match_summary_pools_precision_and_pairs_the_correct_counts():
@@ -97,3 +100,7 @@ def test_scores_are_cached_per_model_and_grid(tmp_path):
     scored_rows(Scorer(), [], folder, [0.05], path)  # a threshold not scored: scored again
     scored_rows(Scorer(), [], tmp_path / "other", [0.2], path)  # another model: scored again
     assert calls == [(0.01, 0.2), (0.05,), (0.2,)]
+    old = {"model": str(folder), "rows": {"0.2": [{"rot_err": 1.0, "n_correct": 1}]}}
+    path.write_text(json.dumps(old))  # a cache without a field this script needs
+    assert "n_predicted" in scored_rows(Scorer(), [], folder, [0.2], path)["0.2"][0]
+    assert len(calls) == 4
