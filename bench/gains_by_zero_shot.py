@@ -1,0 +1,117 @@
+"""Where a fine-tune changes the matches and the poses, by each pair's zero-shot pose (not a
+test; reads a sweep's results.json, seconds).
+
+A fine-tune's mean gain mixes pairs it cannot improve (the zero-shot pose is already within
+5 deg) with the pairs it could. This splits one subset's test pairs by the zero-shot rotation
+error (below 5 deg, 5-20 deg, 20 deg or more / no pose) and gives, per group and fine-tune:
+zero-shot correct matches per pair, their paired change ± SE, the pooled match precision
+(correct over labelled matches, as the report pools it) and acc@5, zero-shot -> fine-tuned.
+How ycb_sweep.md's reading of the Easy matches was measured (session 20):
+
+    .venv/bin/python bench/gains_by_zero_shot.py docs/results/ycb_sweep_v9 \\
+        omniglue-n30 superglue-n30 lightglue-n30 --subset easy
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+import numpy as np
+
+from adapt.evaluation.metrics import paired_difference
+from adapt.report import load_results
+
+#: zero-shot rotation error groups, deg: [low, high)
+GROUPS = ((0.0, 5.0), (5.0, 20.0), (20.0, math.inf))
+
+
+def _err(p: dict) -> float:
+    return math.inf if p["rot_err"] is None else float(p["rot_err"])
+
+
+def _precision(rows: list[dict]) -> float:
+    labelled = sum(p["n_predicted"] for p in rows)
+    return 100.0 * sum(p["n_correct"] for p in rows) / labelled if labelled else math.nan
+
+
+def gains_by_zero_shot(zero: list[dict], tuned: list[dict], th: float = 5.0) -> list[dict]:
+    """One dict per group of :data:`GROUPS` that has pairs: ``group`` (its bounds), ``n``,
+    ``correct0`` (zero-shot correct matches per pair), ``change`` and ``se`` (paired change in
+    correct matches per pair), ``precision0`` / ``precision1`` (%), ``acc0`` / ``acc1`` (acc@``th``,
+    %). Pairs are matched on ``(subset, pair_id)``; a pair either model lacks is left out."""
+    by_key = {(p["subset"], p["pair_id"]): p for p in tuned}
+    both = [(p, by_key[k]) for p in zero if (k := (p["subset"], p["pair_id"])) in by_key]
+    out = []
+    for low, high in GROUPS:
+        g = [(a, b) for a, b in both if low <= _err(a) and (_err(a) < high or high == math.inf)]
+        if not g:
+            continue
+        a, b = [x for x, _ in g], [y for _, y in g]
+        d = paired_difference([p["n_correct"] for p in a], [p["n_correct"] for p in b])
+        out.append({
+            "group": (low, high),
+            "n": len(g),
+            "correct0": float(np.mean([p["n_correct"] for p in a])),
+            "change": d["mean"],
+            "se": d["se"],
+            "precision0": _precision(a),
+            "precision1": _precision(b),
+            "acc0": 100.0 * float(np.mean([_err(p) < th for p in a])),
+            "acc1": 100.0 * float(np.mean([_err(p) < th for p in b])),
+        })  # fmt: skip
+    return out
+
+
+def group_label(group: tuple[float, float]) -> str:
+    low, high = group
+    return f"< {high:g} deg" if low == 0 else (f">= {low:g} deg or none" if math.isinf(high)
+                                              else f"{low:g}-{high:g} deg")  # fmt: skip
+
+
+def table_lines(rows_by_model: dict[str, list[dict]]) -> list[str]:
+    lines = [
+        "| fine-tune | zero-shot rot err | pairs | zero-shot correct / pair | change ± SE | "
+        "precision | acc@5 |",
+        "|---|---|---:|---:|---|---|---|",
+    ]
+    for key, rows in rows_by_model.items():
+        for r in rows:
+            se = "n/a" if not math.isfinite(r["se"]) else f"{r['se']:.1f}"
+            lines.append(
+                f"| {key} | {group_label(r['group'])} | {r['n']} | {r['correct0']:.1f} | "
+                f"{r['change']:+.1f} ± {se} | {r['precision0']:.1f} → {r['precision1']:.1f} % | "
+                f"{r['acc0']:.1f} → {r['acc1']:.1f} |"
+            )
+    return lines
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("sweep", help="sweep folder (or its results.json)")
+    ap.add_argument("models", nargs="+", help="fine-tuned model keys, e.g. omniglue-n30")
+    ap.add_argument("--subset", default="easy")
+    args = ap.parse_args()
+    try:
+        results = load_results(args.sweep)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"gains_by_zero_shot: {e}", file=sys.stderr)
+        return 2
+    models = {m["key"]: m for m in results["models"]}
+    table = {}
+    for key in args.models:
+        zero_key = f"{key.rsplit('-n', 1)[0]}-n0"
+        if key not in models or zero_key not in models:
+            print(f"gains_by_zero_shot: need {key} and {zero_key}; known: {', '.join(models)}",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+        zero, tuned = ([p for p in models[k]["pairs"] if p["subset"] == args.subset]
+                       for k in (zero_key, key))  # fmt: skip
+        table[key] = gains_by_zero_shot(zero, tuned)
+    print("\n".join(table_lines(table)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
