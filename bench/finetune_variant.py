@@ -34,6 +34,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from gains_by_zero_shot import pooled_precision  # noqa: E402
+
 from adapt.evaluation.evaluate import THRESHOLDS  # noqa: E402
 from adapt.evaluation.metrics import paired_difference  # noqa: E402
 from adapt.recipe import recipe_checks, recipe_schema  # noqa: E402
@@ -100,14 +102,10 @@ def match_summary(ref: list[dict], rows: list[dict]) -> dict[str, float]:
         (key[(r["subset"], r["pair_id"])], r) for r in rows if (r["subset"], r["pair_id"]) in key
     ]
 
-    def precision(rs: list[dict]) -> float:
-        matches = sum(r["n_predicted"] for r in rs)
-        return 100.0 * sum(r["n_correct"] for r in rs) / matches if matches else math.nan
-
     d = paired_difference([a["n_correct"] for a, _ in both], [b["n_correct"] for _, b in both])
     return {
-        "precision_ref": precision([a for a, _ in both]),
-        "precision": precision([b for _, b in both]),
+        "precision_ref": pooled_precision([a for a, _ in both]),
+        "precision": pooled_precision([b for _, b in both]),
         "correct_ref": float(np.mean([a["n_correct"] for a, _ in both])),
         "correct": float(np.mean([b["n_correct"] for _, b in both])),
         "correct_change": d["mean"],

@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 
 import numpy as np
+from pose_by_precision import sweep_models
 
 from adapt.evaluation.metrics import paired_difference
-from adapt.report import load_results
 
 #: zero-shot rotation error groups, deg: [low, high)
 GROUPS = ((0.0, 5.0), (5.0, 20.0), (20.0, math.inf))
@@ -31,7 +30,8 @@ def _err(p: dict) -> float:
     return math.inf if p["rot_err"] is None else float(p["rot_err"])
 
 
-def _precision(rows: list[dict]) -> float:
+def pooled_precision(rows: list[dict]) -> float:
+    """Correct over depth-labelled matches (%) pooled over ``rows``, as the report pools it."""
     labelled = sum(p["n_predicted"] for p in rows)
     return 100.0 * sum(p["n_correct"] for p in rows) / labelled if labelled else math.nan
 
@@ -56,8 +56,8 @@ def gains_by_zero_shot(zero: list[dict], tuned: list[dict], th: float = 5.0) -> 
             "correct0": float(np.mean([p["n_correct"] for p in a])),
             "change": d["mean"],
             "se": d["se"],
-            "precision0": _precision(a),
-            "precision1": _precision(b),
+            "precision0": pooled_precision(a),
+            "precision1": pooled_precision(b),
             "acc0": 100.0 * float(np.mean([_err(p) < th for p in a])),
             "acc1": 100.0 * float(np.mean([_err(p) < th for p in b])),
         })  # fmt: skip
@@ -93,19 +93,12 @@ def main() -> int:
     ap.add_argument("models", nargs="+", help="fine-tuned model keys, e.g. omniglue-n30")
     ap.add_argument("--subset", default="easy")
     args = ap.parse_args()
-    try:
-        results = load_results(args.sweep)
-    except (FileNotFoundError, ValueError) as e:
-        print(f"gains_by_zero_shot: {e}", file=sys.stderr)
+    zero_keys = [f"{key.rsplit('-n', 1)[0]}-n0" for key in args.models]
+    models = sweep_models(args.sweep, [*args.models, *zero_keys], "gains_by_zero_shot")
+    if models is None:
         return 2
-    models = {m["key"]: m for m in results["models"]}
     table = {}
-    for key in args.models:
-        zero_key = f"{key.rsplit('-n', 1)[0]}-n0"
-        if key not in models or zero_key not in models:
-            print(f"gains_by_zero_shot: need {key} and {zero_key}; known: {', '.join(models)}",
-                  file=sys.stderr)  # fmt: skip
-            return 2
+    for key, zero_key in zip(args.models, zero_keys):
         zero, tuned = ([p for p in models[k]["pairs"] if p["subset"] == args.subset]
                        for k in (zero_key, key))  # fmt: skip
         table[key] = gains_by_zero_shot(zero, tuned)

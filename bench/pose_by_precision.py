@@ -41,21 +41,30 @@ def pose_by_precision(pairs: list[dict], th: float = 5.0) -> dict[str, list[floa
     }
 
 
+def sweep_models(sweep: str, keys: list[str], prog: str) -> dict[str, dict] | None:
+    """A sweep's models by key; None (after a message on stderr) when the sweep cannot be read
+    or lacks one of ``keys``."""
+    try:
+        results = load_results(sweep)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return None
+    models = {m["key"]: m for m in results["models"]}
+    unknown = [k for k in keys if k not in models]
+    if unknown:
+        print(f"{prog}: no model {unknown}; known: {', '.join(models)}", file=sys.stderr)
+        return None
+    return models
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("sweep", help="sweep folder (or its results.json)")
     ap.add_argument("models", nargs="+", help="model keys, e.g. omniglue-n0")
     ap.add_argument("--subset", default="easy")
     args = ap.parse_args()
-    try:
-        results = load_results(args.sweep)
-    except (FileNotFoundError, ValueError) as e:
-        print(f"pose_by_precision: {e}", file=sys.stderr)
-        return 2
-    models = {m["key"]: m for m in results["models"]}
-    unknown = [k for k in args.models if k not in models]
-    if unknown:
-        print(f"pose_by_precision: no model {unknown}; known: {', '.join(models)}", file=sys.stderr)
+    models = sweep_models(args.sweep, args.models, "pose_by_precision")
+    if models is None:
         return 2
     for key in args.models:
         rows = [p for p in models[key]["pairs"] if p["subset"] == args.subset]
