@@ -160,6 +160,15 @@ class MatchingPairs(Dataset):
         out.items = [(root, rec) for root, rec in self.items if keep(rec)]
         return out
 
+    def repeat(self, counts: Sequence[int]) -> MatchingPairs:
+        """The pairs with pair ``i`` appearing ``counts[i]`` times (0 drops it), in their order:
+        a training set that samples some pairs more often per epoch."""
+        if len(counts) != len(self.items):
+            raise ValueError(f"{len(counts)} counts for {len(self.items)} pairs")
+        out = copy.copy(self)
+        out.items = [item for item, c in zip(self.items, counts) for _ in range(int(c))]
+        return out
+
     def __len__(self) -> int:
         return len(self.items)
 

@@ -11,8 +11,11 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -170,6 +173,28 @@ def pose_validation(
     return validate
 
 
+def focus_counts(rows: Sequence[Mapping[str, Any]], focus: Mapping[str, Any]) -> list[int]:
+    """Times each training pair appears per epoch under ``data.focus``.
+
+    Args:
+        rows: the base's outcome per training pair, in training-set order: ``subset`` and
+            ``rot_err`` (deg; inf where no pose was found).
+        focus: ``factor``, ``min_err_deg`` and ``subsets`` (None: every subset).
+
+    Returns:
+        ``factor`` for a pair of a focused subset whose rotation error is at least
+        ``min_err_deg`` (or not finite), 1 for every other pair.
+    """
+    subsets, factor = focus.get("subsets"), int(focus["factor"])
+    return [
+        factor
+        if (subsets is None or r["subset"] in subsets)
+        and not float(r["rot_err"]) < float(focus["min_err_deg"])
+        else 1
+        for r in rows
+    ]
+
+
 # ----------------------------------------------------------------------------- main entry
 class FinetuneJob:
     """One fine-tuning run, in three stages so that bad input fails before any long work.
@@ -228,6 +253,15 @@ class FinetuneJob:
             log.warning("skipping: %s", msg)
         self.train_objs, self.val_objs = select_instances(loadable, data)
         threshold_pairs(data)  # a misspelt baseline fails here, not after training
+        focused = data["focus"]["subsets"]
+        if focused is not None and (
+            isinstance(focused, str) or not set(focused) <= set(data["pairs"])
+        ):
+            raise ConfigError(
+                f"data.focus.subsets={focused!r}: expected a list of the training subsets "
+                f"(keys of data.pairs: {', '.join(data['pairs'])}), e.g. "
+                "data.focus.subsets=[easy], or null for all"
+            )
 
         if name != "lightglue":
             # Build the architecture the base was trained with (size, guidance, input width);
@@ -247,6 +281,9 @@ class FinetuneJob:
         self.device = resolve_device(conf["train"]["device"])
         self.train_pairs: MatchingPairs | None = None
         self.val_pairs: MatchingPairs | None = None
+        #: what the trainer samples: the training pairs, focused pairs repeated (data.focus)
+        self.train_set: MatchingPairs | None = None
+        self.focus: dict[str, Any] | None = None
 
     def prepare(self) -> None:
         """Render training and validation pairs and compute their frozen features (cached)."""
@@ -272,6 +309,73 @@ class FinetuneJob:
         self.train_pairs.precompute(self.progress, desc="features (train)")
         if len(self.val_pairs):
             self.val_pairs.precompute(self.progress, desc="features (val)")
+        self.train_set = self.train_pairs
+        if int(data["focus"]["factor"]) > 1:
+            rows = self.base_outcome()
+            counts = focus_counts(rows, data["focus"])
+            self.train_set = self.train_pairs.repeat(counts)
+            focused = [r["subset"] for r, c in zip(rows, counts) if c > 1]
+            self.focus = {
+                **data["focus"],
+                "base_threshold": rows[0]["threshold"] if rows else None,
+                "focused_pairs": {k: focused.count(k) for k in data["pairs"]},
+                "samples_per_epoch": len(self.train_set),
+            }
+            log.info("data.focus: %s of %d training pairs repeated %dx (%d samples per epoch)",
+                     self.focus["focused_pairs"], len(rows), data["focus"]["factor"],
+                     len(self.train_set))  # fmt: skip
+
+    def base_outcome(self) -> list[dict[str, Any]]:
+        """The base's rotation error on each training pair, as it trains on them (cached).
+
+        Scored at the threshold the fine-tunes' rule picks for the base on the validation pairs
+        (its step-0 operating point; the matcher's own threshold without validation pairs).
+        The cache in ``data.cache_dir/focus`` is keyed by the base weights, the protocol and the
+        training pairs, so a resumed run focuses on the same pairs.
+        """
+        conf = self.conf
+        pairs = self.train_pairs
+        assert pairs is not None and self.val_pairs is not None
+        key = json.dumps(
+            {
+                "base": self.base_entry["sha256"],
+                "protocol": self.validation_protocol().hash(16),
+                "pairs": [[str(root.name), rec.pair_id] for root, rec in pairs.items],
+                "train_keypoints": pairs.max_keypoints,
+            },
+            sort_keys=True,
+        )
+        path = Path(conf["data"]["cache_dir"]) / "focus" / (
+            hashlib.sha256(key.encode()).hexdigest()[:16] + ".json"
+        )  # fmt: skip
+        if path.is_file():
+            return json.loads(path.read_text())["pairs"]
+        estimator = PoseEstimator(conf["eval"]["pose"])
+        old = float(self.model.conf["filter_threshold"])
+        threshold = old
+        if len(self.val_pairs) and conf["eval"]["val_threshold"] == "grid":
+            threshold = choose_match_threshold(
+                self.model, self.val_pairs, self.device, estimator,
+                n_se=conf["eval"]["threshold_se"],
+            )["match_threshold"]  # fmt: skip
+        self.model.set_filter_threshold(threshold)
+        try:
+            result = evaluate_pairs(
+                pairs, matcher_fn(self.model.to(self.device), self.device), estimator,
+                progress=self.progress, desc="base on training pairs (data.focus)",
+            )  # fmt: skip
+        finally:
+            self.model.set_filter_threshold(old)
+        rows = [
+            {"pair_id": r["pair_id"], "subset": r["subset"], "rot_err": r["rot_err"],
+             "threshold": threshold}
+            for r in result.pairs
+        ]  # fmt: skip
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"key": json.loads(key), "pairs": rows}))
+        tmp.replace(path)
+        return rows
 
     def card(self) -> dict[str, Any]:
         return {
@@ -284,6 +388,7 @@ class FinetuneJob:
                 "val": [r.mesh_id for r in self.val_objs],
             },
             "pairs": {"train": len(self.train_pairs or []), "val": len(self.val_pairs or [])},
+            **({"focus": self.focus} if self.focus else {}),
             "skipped_meshes": self.skipped,
             "protocol": self.validation_protocol().to_json(),
         }
@@ -326,7 +431,7 @@ class FinetuneJob:
         if validate is None:
             train_conf["best_metric"], train_conf["best_mode"] = "loss", "min"
         trainer = Trainer(
-            train_conf, self.model, self.train_pairs, collate, self.out, validate, self.card()
+            train_conf, self.model, self.train_set, collate, self.out, validate, self.card()
         )
         summary = trainer.fit(resume=self.resume)
         summary["operating_point"] = self.choose_operating_point()

@@ -61,6 +61,12 @@ DATA_DEFAULTS: dict[str, Any] = {
     "threshold_pairs": None,
     "cache_dir": "cache",  # renders/ and features/ live here
     "train_keypoints": None,  # train on the top-k of the extracted keypoints (None: all)
+    # Hard-example focus: every training pair of the listed subsets (None: all) that the base
+    # matcher gets wrong (rotation error of at least min_err_deg, or no pose) appears factor
+    # times per epoch. The base is scored once, before training, on the training pairs as it
+    # trains on them, at the threshold the fine-tunes' rule picks for it on the validation
+    # pairs. factor 1: off.
+    "focus": {"factor": 1, "min_err_deg": 20.0, "subsets": None},
 }
 
 
@@ -77,6 +83,8 @@ DATA_CHECKS = {
     "threshold_pairs.hard": Check("int", low=1),
     "cache_dir": Check("str"),
     "train_keypoints": Check("int", low=1, optional=True),
+    "focus.factor": Check("int", low=1),
+    "focus.min_err_deg": Check("float", above=0),
 }
 
 

@@ -100,6 +100,8 @@ LEGACY_VALUES: dict[tuple[str, str], Any] = {
     # the rule picks each run's best checkpoint, so it is part of a run; runs of sweeps v5 / v6
     # (before the key, at one SE) keep their folders under eval.threshold_se=1
     ("eval", "threshold_se"): 1.0,
+    # no hard-example focus, as before the key existed
+    ("data", "focus"): {"factor": 1, "min_err_deg": 20.0, "subsets": None},
 }
 
 

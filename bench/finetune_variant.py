@@ -13,6 +13,15 @@ so the two runs differ by the overrides alone. Both are scored on the split's *t
   against the depth labels, correct matches per pair and its paired change ± SE.
 
 Finished fine-tunes and scorings are reused, so an interrupted run continues where it stopped.
+Where the sweep's run folder is gone (a new checkout), ``--original MATCHER:N`` trains that
+fine-tune again from the config in the sweep's ``results.json`` (the engine is deterministic, so
+it is the same run), into ``OUT/original``; ``--only original`` / ``--only variant`` train one of
+the two and stop, so that both can train side by side on two cores:
+
+    A=".venv/bin/python bench/finetune_variant.py --meshes ../shared/meshes/ycb \\
+        --original omniglue:10 --split docs/results/ycb_sweep_v8/results.json \\
+        --out runs/variant_focus data.focus.factor=3 data.focus.subsets=[easy]"
+    $A --only original & $A --only variant & wait; $A
 
     .venv/bin/python bench/finetune_variant.py --meshes ../shared/meshes/ycb \\
         --run runs/sweep_ycb_v8/runs/omniglue-n10-9cfe6012 \\
@@ -66,6 +75,24 @@ def train_variant(meshes: str, conf: dict[str, Any], folder: Path, progress: boo
     job = FinetuneJob(meshes, conf, folder, resume=state == "partial", progress=progress)
     job.prepare()
     job.fit()
+
+
+def sweep_finetune_conf(meshes: str, results: dict[str, Any], spec: str) -> dict[str, Any]:
+    """The config a sweep gave its fine-tune ``spec`` (``MATCHER:N``), built again from the
+    sweep's ``results.json`` (its config; the split it records must come out the same)."""
+    from adapt.sweep import plan_sweep
+
+    matcher, _, n = spec.partition(":")
+    if not n.isdigit() or int(n) == 0:
+        raise SystemExit(f"--original {spec!r}: expected MATCHER:N with N > 0, e.g. omniglue:10")
+    plan = plan_sweep(Path(meshes), results["config"])
+    recorded = results["split"]
+    again = plan.split.to_json(plan.instances)
+    if any(again[k] != recorded.get(k) for k in ("test", "val", "tune", "train_pool")):
+        raise SystemExit("the sweep's split does not come out the same from its config here")
+    if (matcher, int(n)) not in plan.ft_confs:
+        raise SystemExit(f"the sweep has no fine-tune {spec}: {sorted(plan.ft_confs)}")
+    return plan.ft_confs[(matcher, int(n))]
 
 
 def card_threshold(folder: Path) -> float:
@@ -150,32 +177,58 @@ def comparison_lines(ref: list[dict], rows: list[dict], names: tuple[str, str]) 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--meshes", required=True)
-    ap.add_argument("--run", required=True, help="the original fine-tune folder (its card.json)")
+    origin = ap.add_mutually_exclusive_group(required=True)
+    origin.add_argument("--run", help="the original fine-tune folder (its card.json)")
+    origin.add_argument(
+        "--original",
+        metavar="MATCHER:N",
+        help="train the sweep's fine-tune of MATCHER at N instances again into OUT/original, "
+        "from the --split results.json's config (when its run folder is gone)",
+    )
     ap.add_argument("--split", required=True, help="the sweep's results.json (its 'split')")
     ap.add_argument("--out", required=True)
     ap.add_argument("--recipe", default="quick", help="the recipe whose test renders score both")
     ap.add_argument("--pairs", type=int, default=16, help="per tuning object and subset")
     ap.add_argument("--common", type=float, default=0.2, help="the common match threshold")
     ap.add_argument("--progress", action="store_true", help="training progress bar")
+    ap.add_argument(
+        "--only",
+        choices=("original", "variant"),
+        help="train only this run and stop (with --original, to train both side by side; "
+        "a later call without --only reuses them)",
+    )
     ap.add_argument("overrides", nargs="+", help="key=value: what the variant changes")
     args = ap.parse_args()
 
     from checkpoint_scores import GridScorer
 
-    run, out = Path(args.run), Path(args.out)
-    split = json.loads(Path(args.split).read_text())["split"]
+    out = Path(args.out)
+    results = json.loads(Path(args.split).read_text())
+    split = results["split"]
     tuning = split.get("tune") or []
     if not tuning:
         raise SystemExit(f"{args.split} records no tuning objects")
-    card = json.loads((run / "card.json").read_text())
-    conf = variant_conf(card, args.overrides)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.original:
+        run = out / "original"
+        original = sweep_finetune_conf(args.meshes, results, args.original)
+        if args.only != "variant":
+            train_variant(args.meshes, original, run, args.progress)
+        conf = variant_conf({"recipe": original}, args.overrides)
+    else:
+        if args.only == "original":
+            raise SystemExit("--only original needs --original (with --run it is trained)")
+        run = Path(args.run)
+        conf = variant_conf(json.loads((run / "card.json").read_text()), args.overrides)
     used = set(conf["data"]["train_ids"] or []) | set(conf["data"]["val_ids"] or [])
     if used & set(tuning) or set(tuning) & set(split["test"]):
         raise SystemExit("the tuning objects overlap the training, validation or test objects")
-    out.mkdir(parents=True, exist_ok=True)
     (out / "overrides.json").write_text(json.dumps({"run": str(run), "overrides": args.overrides}))
     variant = out / "finetune"
-    train_variant(args.meshes, conf, variant, args.progress)
+    if args.only != "original":
+        train_variant(args.meshes, conf, variant, args.progress)
+    if args.only:
+        return 0
 
     scorer = GridScorer(args.recipe, args.meshes, args.pairs)
     sets = scorer.test_sets(tuning)

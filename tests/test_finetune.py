@@ -384,3 +384,75 @@ def test_each_checkpoint_is_validated_at_its_own_operating_point(finished, meshe
     kept = next(r for r in rows if r["step"] == fixed_card["best"]["step"] and "val/acc_mean" in r)
     assert kept["val/acc_mean"] == pytest.approx(grid[th])
     assert fixed_card["protocol"]["operating_point"]["match_threshold"] == float(th)
+
+
+def test_focus_counts_repeat_the_pairs_the_base_gets_wrong_in_the_focused_subsets():
+    from adapt.finetuning import focus_counts
+
+    rows = [
+        {"subset": "easy", "rot_err": 3.0},
+        {"subset": "easy", "rot_err": 20.0},  # at the bound: wrong
+        {"subset": "easy", "rot_err": float("inf")},  # no pose
+        {"subset": "hard", "rot_err": 40.0},
+        {"subset": "hard", "rot_err": 1.0},
+    ]
+    focus = {"factor": 3, "min_err_deg": 20.0, "subsets": ["easy"]}
+    assert focus_counts(rows, focus) == [1, 3, 3, 1, 1]
+    assert focus_counts(rows, {**focus, "subsets": None}) == [1, 3, 3, 3, 1]
+    assert focus_counts(rows, {**focus, "factor": 1}) == [1] * 5
+
+
+def test_matching_pairs_repeat_keeps_the_order_and_checks_the_counts(finished):
+    _, job, _, _, _ = finished
+    pairs = job.train_pairs
+    ids = [r.pair_id for r in pairs.records]
+    counts = [2] + [0] * (len(ids) - 1)
+    assert [r.pair_id for r in pairs.repeat(counts).records] == [ids[0], ids[0]]
+    assert len(pairs.repeat([1] * len(ids))) == len(pairs)
+    with pytest.raises(ValueError, match="counts"):
+        pairs.repeat([1])
+
+
+def test_focus_trains_on_the_base_failures_more_often_and_caches_the_base_outcome(
+    meshes, tmp_path, monkeypatch
+):
+    """data.focus: the base is scored once on the training pairs; the pairs it gets wrong
+    (here every pair off by more than 1e-6 deg, so the focus is not empty) are sampled factor
+    times per epoch; the card says how many; a second job reads the outcome from the cache."""
+    import adapt.finetuning as ft
+
+    conf = tiny_conf(tmp_path)
+    conf["data"]["pairs"] = {"easy": 2, "hard": 1}
+    conf["data"]["focus"] = {"factor": 3, "min_err_deg": 1e-6, "subsets": ["easy"]}
+    job = FinetuneJob(meshes, conf, tmp_path / "ckpt", progress=False)
+    job.prepare()
+    rows = json.loads(next((tmp_path / "cache" / "focus").glob("*.json")).read_text())["pairs"]
+    assert [r["pair_id"] for r in rows] == [r.pair_id for r in job.train_pairs.records]
+    counts = ft.focus_counts(rows, conf["data"]["focus"])
+    assert counts.count(3) == sum(r["subset"] == "easy" for r in rows) > 0
+    assert len(job.train_set) == sum(counts) == len(job.train_pairs) + 2 * counts.count(3)
+    job.fit()
+    card = json.loads((tmp_path / "ckpt" / "card.json").read_text())
+    assert card["focus"]["focused_pairs"] == {"easy": counts.count(3), "hard": 0}
+    assert card["focus"]["samples_per_epoch"] == sum(counts)
+    assert card["pairs"]["train"] == len(job.train_pairs)
+
+    def no_scoring(*args, **kwargs):
+        raise AssertionError("the base outcome should come from the cache")
+
+    monkeypatch.setattr(ft, "evaluate_pairs", no_scoring)
+    again = FinetuneJob(meshes, conf, tmp_path / "again", progress=False)
+    again.prepare()
+    assert [r.pair_id for r in again.train_set.records] == [
+        r.pair_id for r in job.train_set.records
+    ]
+
+
+def test_focus_on_an_unknown_subset_fails_before_any_work(meshes, tmp_path):
+    from synth.config import ConfigError
+
+    conf = tiny_conf(tmp_path)
+    conf["data"]["focus"]["subsets"] = ["medium"]
+    with pytest.raises(ConfigError, match="data.focus.subsets"):
+        FinetuneJob(meshes, conf, tmp_path / "ckpt", progress=False)
+    assert not (tmp_path / "cache").exists()

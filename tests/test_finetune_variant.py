@@ -14,9 +14,11 @@ from finetune_variant import (  # noqa: E402
     comparison_lines,
     match_summary,
     scored_rows,
+    sweep_finetune_conf,
     variant_conf,
 )
 
+from adapt.evaluation.run import build_eval_config  # noqa: E402
 from adapt.recipe import build_config  # noqa: E402
 from synth.config import ConfigError  # noqa: E402
 
@@ -104,3 +106,25 @@ def test_scores_are_cached_per_model_and_grid(tmp_path):
     path.write_text(json.dumps(old))  # a cache without a field this script needs
     assert "n_predicted" in scored_rows(Scorer(), [], folder, [0.2], path)["0.2"][0]
     assert len(calls) == 4
+
+
+def test_a_sweep_fine_tune_is_rebuilt_from_its_results_json(demo_meshes):
+    """--original: the config the sweep gave a fine-tune, from results.json alone; a split that
+    does not come out the same here, a bad spec or a fine-tune the sweep lacks stop it."""
+    from adapt.sweep import plan_sweep
+
+    conf = build_eval_config(
+        "quick", ["sweep.instances=[0,1]", "data.val_instances=1", "sweep.matchers=[lightglue]"]
+    )
+    plan = plan_sweep(demo_meshes, conf)
+    results = json.loads(json.dumps({"config": plan.conf, "split": plan.split.to_json([0, 1])}))
+    again = sweep_finetune_conf(str(demo_meshes), results, "lightglue:1")
+    assert json.dumps(again, sort_keys=True) == json.dumps(
+        plan.ft_confs[("lightglue", 1)], sort_keys=True
+    )
+    for spec in ("lightglue", "lightglue:0", "lightglue:2"):
+        with pytest.raises(SystemExit):
+            sweep_finetune_conf(str(demo_meshes), results, spec)
+    results["split"]["test"] = results["split"]["test"][::-1] + ["another"]
+    with pytest.raises(SystemExit, match="split"):
+        sweep_finetune_conf(str(demo_meshes), results, "lightglue:1")

@@ -528,6 +528,21 @@ def test_runs_from_before_a_recipe_key_keep_their_identity():
     assert recipe_identity(ft) != recipe_identity(old)
 
 
+def test_runs_from_before_data_focus_keep_their_folder_and_a_focus_is_another_fine_tune():
+    from adapt.sweep import finetune_conf, recipe_identity
+
+    conf = build_eval_config("quick", [])
+    split = split_objects([f"obj{i:02d}" for i in range(20)], conf)
+    ft = finetune_conf(conf, "lightglue", 3, split)
+    old = json.loads(json.dumps(ft))
+    del old["data"]["focus"]
+    assert recipe_identity(ft) == recipe_identity(old)
+    focused = finetune_conf(
+        build_eval_config("quick", ["data.focus.factor=3"]), "lightglue", 3, split
+    )
+    assert recipe_identity(focused) != recipe_identity(old)
+
+
 def test_the_threshold_rule_is_part_of_a_fine_tune():
     """eval.threshold_se picks each validated checkpoint's score, so the kept ``best``: a run
     at another value is another fine-tune; a card from before the key (one SE) is the run of
