@@ -46,7 +46,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from gains_by_zero_shot import pooled_precision  # noqa: E402
+from gains_by_zero_shot import gains_by_zero_shot, pooled_precision, table_lines  # noqa: E402
 
 from adapt.evaluation.evaluate import THRESHOLDS  # noqa: E402
 from adapt.evaluation.metrics import paired_difference  # noqa: E402
@@ -177,6 +177,20 @@ def comparison_lines(ref: list[dict], rows: list[dict], names: tuple[str, str]) 
     return lines
 
 
+def by_original_lines(ref: list[dict], rows: list[dict]) -> list[str]:
+    """Per subset, the pairs grouped by the original's rotation error
+    (:func:`gains_by_zero_shot.gains_by_zero_shot`): correct matches, their change, precision
+    and acc@5, original -> variant."""
+    subsets = sorted({r["subset"] for r in ref})
+    groups = {
+        f"variant, {s}": gains_by_zero_shot(
+            [r for r in ref if r["subset"] == s], [r for r in rows if r["subset"] == s]
+        )
+        for s in subsets
+    }
+    return table_lines(groups, "original")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--meshes", required=True)
@@ -253,6 +267,15 @@ def main() -> int:
         "",
         *comparison_lines(
             rows["original"][str(own["original"])], rows["variant"][str(own["variant"])], names
+        ),
+        "",
+        "## By the original's rotation error, each at its own card threshold",
+        "",
+        "Where the variant changes the matches: each subset's pairs grouped by the original's",
+        "pose (already right, close, or wrong by 20 deg or more / no pose).",
+        "",
+        *by_original_lines(
+            rows["original"][str(own["original"])], rows["variant"][str(own["variant"])]
         ),
         "",
         f"## Both at {args.common:g}",

@@ -70,9 +70,11 @@ def group_label(group: tuple[float, float]) -> str:
                                               else f"{low:g}-{high:g} deg")  # fmt: skip
 
 
-def table_lines(rows_by_model: dict[str, list[dict]]) -> list[str]:
+def table_lines(rows_by_model: dict[str, list[dict]], reference: str = "zero-shot") -> list[str]:
+    """A markdown table of :func:`gains_by_zero_shot` rows per model; ``reference`` names the
+    model whose rotation error groups the pairs."""
     lines = [
-        "| fine-tune | zero-shot rot err | pairs | zero-shot correct / pair | change ± SE | "
+        f"| fine-tune | {reference} rot err | pairs | {reference} correct / pair | change ± SE | "
         "precision | acc@5 |",
         "|---|---|---:|---:|---|---|---|",
     ]

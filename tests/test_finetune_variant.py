@@ -11,6 +11,7 @@ import json  # noqa: E402
 
 import pytest  # noqa: E402
 from finetune_variant import (  # noqa: E402
+    by_original_lines,
     comparison_lines,
     match_summary,
     scored_rows,
@@ -128,3 +129,19 @@ def test_a_sweep_fine_tune_is_rebuilt_from_its_results_json(demo_meshes):
     results["split"]["test"] = results["split"]["test"][::-1] + ["another"]
     with pytest.raises(SystemExit, match="split"):
         sweep_finetune_conf(str(demo_meshes), results, "lightglue:1")
+
+
+def test_pairs_are_grouped_by_the_original_pose_per_subset():
+    # Easy: one pair the original solves (the variant loses it), one it gets wrong by 30 deg
+    ref = [_row("easy", 0, 2.0, 10, 8), _row("easy", 1, 30.0, 10, 2), _row("hard", 0, None, 4, 0)]
+    new = [_row("easy", 0, 9.0, 10, 6), _row("easy", 1, 3.0, 10, 7), _row("hard", 0, 50.0, 4, 1)]
+    lines = by_original_lines(ref, new)
+    rows = [line.split(" | ") for line in lines[2:]]
+    assert [(r[0].lstrip("| "), r[1], r[2]) for r in rows] == [
+        ("variant, easy", "< 5 deg", "1"),
+        ("variant, easy", ">= 20 deg or none", "1"),
+        ("variant, hard", ">= 20 deg or none", "1"),
+    ]
+    assert rows[0][4].startswith("-2.0") and rows[0][6].startswith("100.0 → 0.0")
+    assert rows[1][4].startswith("+5.0") and rows[1][6].startswith("0.0 → 100.0")
+    assert "original rot err" in lines[0]
