@@ -257,7 +257,7 @@ def main() -> int:
     }
     names = ("original", "variant")
     text = [
-        f"# {run.name} and its variant {' '.join(args.overrides)}",
+        f"# {run} and its variant {' '.join(args.overrides)}",
         "",
         f"Scored on {len(tuning)} tuning objects x {args.pairs} pairs per subset "
         f"({args.recipe} recipe test renders). Changes are variant minus original, paired.",
