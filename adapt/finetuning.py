@@ -50,7 +50,7 @@ from adapt.recipe import (
     threshold_pairs,
 )
 from adapt.training import Trainer, load_weights, read_card
-from adapt.training.checkpoint import write_card
+from adapt.training.checkpoint import atomic_write_text, write_card
 from synth.config import ConfigError, check_values, merge
 from synth.gt import KeypointLabeler
 from synth.meshes import MeshError, MeshRecord, load_mesh, scan_meshes
@@ -311,13 +311,13 @@ class FinetuneJob:
             self.val_pairs.precompute(self.progress, desc="features (val)")
         self.train_set = self.train_pairs
         if int(data["focus"]["factor"]) > 1:
-            rows = self.base_outcome()
+            rows, threshold = self.base_outcome()
             counts = focus_counts(rows, data["focus"])
             self.train_set = self.train_pairs.repeat(counts)
             focused = [r["subset"] for r, c in zip(rows, counts) if c > 1]
             self.focus = {
                 **data["focus"],
-                "base_threshold": rows[0]["threshold"] if rows else None,
+                "base_threshold": threshold,
                 "focused_pairs": {k: focused.count(k) for k in data["pairs"]},
                 "samples_per_epoch": len(self.train_set),
             }
@@ -325,8 +325,9 @@ class FinetuneJob:
                      self.focus["focused_pairs"], len(rows), data["focus"]["factor"],
                      len(self.train_set))  # fmt: skip
 
-    def base_outcome(self) -> list[dict[str, Any]]:
-        """The base's rotation error on each training pair, as it trains on them (cached).
+    def base_outcome(self) -> tuple[list[dict[str, Any]], float]:
+        """The base's rotation error on each training pair, as it trains on them, and the match
+        threshold it was scored at (cached).
 
         Scored at the threshold the fine-tunes' rule picks for the base on the validation pairs
         (its step-0 operating point; the matcher's own threshold without validation pairs).
@@ -349,7 +350,8 @@ class FinetuneJob:
             hashlib.sha256(key.encode()).hexdigest()[:16] + ".json"
         )  # fmt: skip
         if path.is_file():
-            return json.loads(path.read_text())["pairs"]
+            cached = json.loads(path.read_text())
+            return cached["pairs"], cached["threshold"]
         estimator = PoseEstimator(conf["eval"]["pose"])
         old = float(self.model.conf["filter_threshold"])
         threshold = old
@@ -366,16 +368,13 @@ class FinetuneJob:
             )  # fmt: skip
         finally:
             self.model.set_filter_threshold(old)
-        rows = [
-            {"pair_id": r["pair_id"], "subset": r["subset"], "rot_err": r["rot_err"],
-             "threshold": threshold}
-            for r in result.pairs
-        ]  # fmt: skip
+        rows = [{k: r[k] for k in ("pair_id", "subset", "rot_err")} for r in result.pairs]
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"key": json.loads(key), "pairs": rows}))
-        tmp.replace(path)
-        return rows
+        # json, not the strict atomic_write_json: a pair without a pose has rot_err inf
+        atomic_write_text(
+            path, json.dumps({"key": json.loads(key), "threshold": threshold, "pairs": rows})
+        )
+        return rows, threshold
 
     def card(self) -> dict[str, Any]:
         return {

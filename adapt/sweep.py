@@ -58,7 +58,7 @@ from adapt.evaluation.run import (
     validate_threshold,
     write_json,
 )
-from adapt.recipe import eval_schema, finetune_part, recipe_schema, retarget
+from adapt.recipe import DATA_DEFAULTS, eval_schema, finetune_part, recipe_schema, retarget
 from adapt.training.engine import SELECTION_KEYS
 from adapt.training.metrics_log import validation_history
 from synth.config import merge
@@ -101,7 +101,7 @@ LEGACY_VALUES: dict[tuple[str, str], Any] = {
     # (before the key, at one SE) keep their folders under eval.threshold_se=1
     ("eval", "threshold_se"): 1.0,
     # no hard-example focus, as before the key existed
-    ("data", "focus"): {"factor": 1, "min_err_deg": 20.0, "subsets": None},
+    ("data", "focus"): DATA_DEFAULTS["focus"],
 }
 
 
