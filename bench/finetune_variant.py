@@ -220,6 +220,9 @@ def main() -> int:
     from checkpoint_scores import GridScorer
 
     out = Path(args.out)
+    for given, path in (("--split", args.split), ("--run", args.run and f"{args.run}/card.json")):
+        if path and not Path(path).is_file():
+            raise SystemExit(f"{given}: {path} is not a file (a sweep's results.json / a run)")
     results = json.loads(Path(args.split).read_text())
     split = results["split"]
     tuning = split.get("tune") or []

@@ -32,6 +32,13 @@ from adapt.report import success_by_pair  # noqa: E402
 def own_rows(folder: Path) -> dict[str, list[dict[str, Any]]]:
     """``{"original": rows, "variant": rows}`` of a finetune_variant folder, each model's rows
     at its own card threshold."""
+    needed = [folder / n for n in ("overrides.json", "scores_original.json", "scores_variant.json")]
+    missing = [str(p) for p in needed if not p.is_file()]
+    if missing:
+        raise SystemExit(
+            f"{folder} is not a finished finetune_variant --out folder (missing "
+            f"{', '.join(missing)}); run bench/finetune_variant.py into it first"
+        )
     run = Path(json.loads((folder / "overrides.json").read_text())["run"])
     out = {}
     for name, model in (("original", run), ("variant", folder / "finetune")):

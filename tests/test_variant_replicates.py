@@ -50,3 +50,8 @@ def test_each_model_is_read_at_its_own_card_threshold(tmp_path):
     (out / "scores_variant.json").write_text(json.dumps({"model": "x", "rows": {"0.2": []}}))
     with pytest.raises(SystemExit, match="threshold"):
         own_rows(out)
+
+
+def test_a_folder_that_is_not_a_finished_comparison_is_named(tmp_path):
+    with pytest.raises(SystemExit, match="scores_variant.json"):
+        own_rows(tmp_path)
