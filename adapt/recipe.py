@@ -70,6 +70,30 @@ DATA_DEFAULTS: dict[str, Any] = {
 }
 
 
+#: Keys added to the recipe after runs were made without them, with the value that gives the
+#: behaviour of those runs (``eval.val_threshold: model`` = validation at the matcher's
+#: threshold, as before the key existed). At that value a key is left out wherever configs are
+#: compared, so older runs keep their identity (adapt.sweep) and older sweeps still merge with
+#: newer ones (adapt.report).
+LEGACY_VALUES: dict[tuple[str, str], Any] = {
+    ("eval", "val_threshold"): "model",
+    # the rule picks each run's best checkpoint, so it is part of a run; runs of sweeps v5 / v6
+    # (before the key, at one SE) keep their folders under eval.threshold_se=1
+    ("eval", "threshold_se"): 1.0,
+    # no hard-example focus, as before the key existed
+    ("data", "focus"): DATA_DEFAULTS["focus"],
+}
+
+
+def drop_legacy_values(conf: dict[str, Any]) -> dict[str, Any]:
+    """``conf`` (changed in place and returned) without the keys of :data:`LEGACY_VALUES`
+    that hold their legacy value."""
+    for (section, key), value in LEGACY_VALUES.items():
+        if isinstance(conf.get(section), dict) and conf[section].get(key) == value:
+            conf[section].pop(key)
+    return conf
+
+
 #: Value checks of the data section (:func:`synth.config.check_values`).
 DATA_CHECKS = {
     "instances": Check("int", low=1),

@@ -47,6 +47,7 @@ from adapt.evaluation.run import (
     write_json,
 )
 from adapt.protocol import recorded_protocol, require_same_protocol
+from adapt.recipe import drop_legacy_values
 
 #: OmniGlue (Jiang et al., "OmniGlue: Generalizable Feature Matching with Foundation Model
 #: Guidance", CVPR 2024, arXiv:2405.12979), Table 4: pose accuracy (%, rotation error below
@@ -122,8 +123,10 @@ def merge_results(sources: list[dict[str, Any]], names: list[str] | None = None)
     instance counts run as separate sweeps, on other machines): the union of their models.
 
     The sources must agree on everything but ``sweep.matchers`` / ``sweep.instances``: the
-    config, the split (test, validation and tuning objects, the nested training sets where
-    they overlap), the test pairs and the pictured pairs. A model present in several sources
+    config (a key of :data:`adapt.recipe.LEGACY_VALUES` at its legacy value counts as absent,
+    so a sweep from before the key merges with a newer one), the split (test, validation and
+    tuning objects, the nested training sets where they overlap), the test pairs and the
+    pictured pairs. A model present in several sources
     must have the same per-pair outcomes there. Gains and resolution are recomputed.
     ``names``: where each source came from (error messages, ``run.merged_from``).
 
@@ -136,7 +139,7 @@ def merge_results(sources: list[dict[str, Any]], names: list[str] | None = None)
     names = names or [f"source {i + 1}" for i in range(len(sources))]
 
     def comparable_config(res: dict[str, Any]) -> dict[str, Any]:
-        conf = json.loads(json.dumps(res["config"]))
+        conf = drop_legacy_values(json.loads(json.dumps(res["config"])))
         for k in MERGEABLE_KEYS:
             conf.get("sweep", {}).pop(k, None)
         return conf

@@ -58,7 +58,13 @@ from adapt.evaluation.run import (
     validate_threshold,
     write_json,
 )
-from adapt.recipe import DATA_DEFAULTS, eval_schema, finetune_part, recipe_schema, retarget
+from adapt.recipe import (
+    drop_legacy_values,
+    eval_schema,
+    finetune_part,
+    recipe_schema,
+    retarget,
+)
 from adapt.training.engine import SELECTION_KEYS
 from adapt.training.metrics_log import validation_history
 from synth.config import merge
@@ -89,20 +95,6 @@ RUN_IRRELEVANT = (
 #: with ``train.keep_validated`` they are left out of a fine-tune's identity too, and a change
 #: re-chooses among the kept weights.
 RESELECTABLE = SELECTION_KEYS
-
-
-#: Keys added to the recipe after fine-tunes were run without them, with the value that gives
-#: the behaviour of those runs: at that value a key is left out of the identity, so the older
-#: runs keep their folders and are reused (``eval.val_threshold: model`` = validation at the
-#: matcher's threshold, as before the key existed).
-LEGACY_VALUES: dict[tuple[str, str], Any] = {
-    ("eval", "val_threshold"): "model",
-    # the rule picks each run's best checkpoint, so it is part of a run; runs of sweeps v5 / v6
-    # (before the key, at one SE) keep their folders under eval.threshold_se=1
-    ("eval", "threshold_se"): 1.0,
-    # no hard-example focus, as before the key existed
-    ("data", "focus"): DATA_DEFAULTS["focus"],
-}
 
 
 class SweepError(RuntimeError):
@@ -252,9 +244,7 @@ def recipe_identity(ft_conf: dict[str, Any]) -> dict[str, Any]:
     for section, key in RUN_IRRELEVANT:
         if isinstance(out.get(section), dict):
             out[section].pop(key, None)
-    for (section, key), value in LEGACY_VALUES.items():
-        if isinstance(out.get(section), dict) and out[section].get(key) == value:
-            out[section].pop(key)
+    drop_legacy_values(out)
     train = out.get("train")
     if isinstance(train, dict) and keep_validated:
         # with every validated step's weights kept, the rule that picks best among them is

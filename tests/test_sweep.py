@@ -741,6 +741,15 @@ def test_sweeps_run_apart_merge_into_the_same_report(swept, tmp_path, capsys):
     other["config"]["train"]["steps"] += 1
     with pytest.raises(ValueError, match="config .* differs"):
         merge_results([only_zero, other])
+    # a sweep from before a recipe key (here data.focus) merges with one at its legacy value,
+    # not with one that uses the key
+    before_key = json.loads(json.dumps(only_zero))
+    del before_key["config"]["data"]["focus"]
+    assert len(merge_results([before_key, finetuned])["models"]) == 3
+    other = json.loads(json.dumps(finetuned))
+    other["config"]["data"]["focus"]["factor"] = 3
+    with pytest.raises(ValueError, match="config .* differs"):
+        merge_results([before_key, other])
     capsys.readouterr()
     assert main(["report", str(tmp_path / "bad"), "--merge", str(tmp_path / "missing")]) == 2
     assert "adapt sweep" in capsys.readouterr().err
