@@ -18,6 +18,9 @@ data:
   val_pairs: {easy: 8, hard: 8}    # validation pairs per held-out object, per baseline (64 in all)
   cache_dir: cache           # renders/ and features/ are cached here and reused by reruns
   train_keypoints: 256       # train on the top 256 of the 512 keypoints (halves a CPU step)
+  # All 512 (the test count) for OmniGlue 10 on the tuning objects, two seeds: Hard +1.9 / +3.6
+  # +- 0.8 / 1.1 at 10 / 20 deg, Easy no change, twice the training time; kept at 256 under the
+  # committed sweeps, the candidate for the next one (finetune_ycb_quick.md, session 22).
   # Hard-example focus, off: factor 3 on the Easy pairs the base gets wrong (>= 20 deg) gained
   # no pose cell for OmniGlue 10 on the tuning objects (finetune_ycb_quick.md, session 21).
   focus: {factor: 1, min_err_deg: 20.0, subsets: null}
