@@ -126,8 +126,8 @@ def merge_results(sources: list[dict[str, Any]], names: list[str] | None = None)
     config (a key of :data:`adapt.recipe.LEGACY_VALUES` at its legacy value counts as absent,
     so a sweep from before the key merges with a newer one), the split (test, validation and
     tuning objects, the nested training sets where they overlap), the test pairs and the
-    pictured pairs. A model present in several sources
-    must have the same per-pair outcomes there. Gains and resolution are recomputed.
+    pictured pairs. A model present in several sources must have the same per-pair outcomes
+    there. Gains and resolution are recomputed.
     ``names``: where each source came from (error messages, ``run.merged_from``).
 
     Raises:
