@@ -1,6 +1,6 @@
 import pytest
 
-from synth.config import ConfigError, load_recipe, merge, parse_overrides
+from synth.config import REPO_RECIPES, ConfigError, load_recipe, merge, parse_overrides
 
 DEFAULTS = {"a": 1, "b": {"c": 2.0, "d": [1, 2]}, "free": {"__open__": True}}
 
@@ -42,3 +42,16 @@ def test_a_renamed_section_replaces_its_defaults():
     assert merge({"x": {"name": "a", "k": 1}}, {"x": {"name": "b", "j": 2}}) == {
         "x": {"name": "b", "j": 2}
     }
+
+
+@pytest.mark.parametrize("path", sorted(REPO_RECIPES.glob("*.yaml")), ids=lambda p: p.stem)
+def test_every_shipped_recipe_builds(path):
+    """A shipped recipe loads under its command's keys and value checks (a typo in a key or a
+    value out of range fails here, not hours into a run). ``pretrain_*`` are ``adapt pretrain``'s;
+    the others are ``adapt finetune`` / ``eval`` / ``sweep``'s."""
+    from adapt.pretrain import build_pretrain_config
+    from adapt.recipe import build_config
+
+    build = build_pretrain_config if path.stem.startswith("pretrain") else build_config
+    conf = build(path.stem)
+    assert conf["train"]["steps"] > 0
