@@ -331,6 +331,11 @@ def _cmd_report(args: argparse.Namespace) -> int:
         merged = merge_sweeps(args.merge, args.dir)
         n_models = len(merged["models"])
         print(f"merged {len(args.merge)} sweeps, {n_models} models: {args.dir}/results.json")
+        if merged["viz"].get("missing"):
+            print(
+                f"match pictures no sweep folder holds (left out of the report): "
+                f"{', '.join(merged['viz']['missing'])}"
+            )
     for path in write_report(args.dir):
         print(path)
     return 0

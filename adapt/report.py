@@ -208,8 +208,10 @@ def merge_results(sources: list[dict[str, Any]], names: list[str] | None = None)
 
 def merge_sweeps(sources: list[str | Path], out: str | Path) -> dict[str, Any]:
     """Write ``out/results.json`` as :func:`merge_results` of these sweep folders (or their
-    results.json) and copy their match pictures along; returns the merged results. Nothing is
-    written when the sources do not merge."""
+    results.json) and copy their match pictures along; returns the merged results. A picture
+    that no source folder holds (a sweep whose runs folder is gone, merged from its committed
+    results) is dropped from ``viz.files`` and named in ``viz.missing``, so that the report
+    links only pictures it has. Nothing is written when the sources do not merge."""
     import shutil
 
     merged = merge_results([load_results(s) for s in sources], [str(s) for s in sources])
@@ -222,6 +224,11 @@ def merge_sweeps(sources: list[str | Path], out: str | Path) -> dict[str, Any]:
         for name in merged["viz"]["files"]:  # the pictures only adapt sweep can draw
             if (folder / name).is_file():
                 shutil.copy2(folder / name, out / name)
+    files = merged["viz"]["files"]
+    missing = sorted(name for name in files if not (out / name).is_file())
+    merged["viz"]["files"] = {k: v for k, v in files.items() if k not in missing}
+    if missing:
+        merged["viz"]["missing"] = missing
     write_json(out / "results.json", merged)
     return merged
 
@@ -764,6 +771,10 @@ def table_markdown(results: dict[str, Any]) -> str:
                   "GT, red: wrong; uncertain GT not drawn):", ""]  # fmt: skip
         for name, v in files.items():
             lines.append(f"- [{name}]({name}): {v['matcher']}, {v['subset']} pair `{v['pair_id']}`")
+    missing = results.get("viz", {}).get("missing", [])
+    if missing:
+        lines += ["", f"Not here: {', '.join(missing)} (merged from a sweep whose folder no "
+                  "longer held them)."]  # fmt: skip
     seeds = f"`data.seed={conf['data']['seed']}`, `sweep.seed={conf['sweep']['seed']}`"
     lines += ["", f"Seeds: {seeds}; every number and the full config are in results.json and "
               "results.csv.", ""]  # fmt: skip

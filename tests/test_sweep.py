@@ -729,6 +729,18 @@ def test_sweeps_run_apart_merge_into_the_same_report(swept, tmp_path, capsys):
     assert (merged_dir / "table.md").read_text() == (out / "table.md").read_text()
     for name in full["viz"]["files"]:  # pictures come along from the sweep folders
         assert (merged_dir / name).is_file(), name
+    # a picture that no folder holds is left out of the report, and said
+    lost = sorted(full["viz"]["files"])[0]
+    (tmp_path / "b" / lost).unlink()
+    capsys.readouterr()
+    assert main(["report", str(tmp_path / "merged2"), "--merge", str(tmp_path / "a"),
+                 str(tmp_path / "b")]) == 0  # fmt: skip
+    assert lost in capsys.readouterr().out
+    merged = json.loads((tmp_path / "merged2" / "results.json").read_text())
+    assert merged["viz"]["missing"] == [lost] and lost not in merged["viz"]["files"]
+    table = (tmp_path / "merged2" / "table.md").read_text()
+    assert f"[{lost}]" not in table and f"Not here: {lost}" in table
+    assert sorted(full["viz"]["files"])[-1] in table
 
     # a model evaluated twice with other outcomes, or another recipe, is refused
     from adapt.report import merge_results
