@@ -333,7 +333,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
         print(f"merged {len(args.merge)} sweeps, {n_models} models: {args.dir}/results.json")
         if merged["viz"].get("missing"):
             print(
-                f"match pictures no sweep folder holds (left out of the report): "
+                "match pictures no sweep folder holds (left out of the report): "
                 f"{', '.join(merged['viz']['missing'])}"
             )
     for path in write_report(args.dir):
