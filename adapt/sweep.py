@@ -301,11 +301,12 @@ def card_identity(card: dict[str, Any]) -> dict[str, Any]:
     return recipe_identity(card.get("recipe", {}))
 
 
-def run_state(folder: Path, ft_conf: dict[str, Any]) -> str:
+def run_state(folder: Path, ft_conf: dict[str, Any], base: Path | None = None) -> str:
     """``finished``, ``partial`` (resumable) or ``empty`` for a fine-tune folder. A run whose
     steps are done but whose card has no validated ``operating_point`` yet, or whose ``best``
     was chosen by another rule (:data:`RESELECTABLE`), is ``partial``: resuming it only
-    chooses the threshold, or best and then the threshold.
+    chooses the threshold, or best and then the threshold. ``base`` is the checkpoint folder
+    the run starts from where it is not the matcher's shipped base.
 
     Raises:
         SweepError: the folder holds a run of another recipe.
@@ -321,7 +322,7 @@ def run_state(folder: Path, ft_conf: dict[str, Any]) -> str:
                 "another --out"
             )
         started = (card.get("base") or {}).get("sha256")
-        current = base_sha256(ft_conf["matcher"]["name"]) if started else None
+        current = base_sha256(ft_conf["matcher"]["name"], base) if started else None
         if current and started != current:
             # the recipe names its base by matcher, not by content: a replaced shipped base
             # would otherwise reuse fine-tunes of the old one
@@ -365,12 +366,13 @@ def operating_point_current(card: dict[str, Any], ft_conf: dict[str, Any]) -> bo
     return op.get("rule") == rule and dict(used) == threshold_pairs(ft_conf["data"])
 
 
-def base_sha256(matcher: str) -> str | None:
-    """sha256 of the shipped base weights a fine-tune of ``matcher`` starts from (None for
-    lightglue, whose bundled weights come with the installed wheel)."""
+def base_sha256(matcher: str, base: Path | None = None) -> str | None:
+    """sha256 of the base weights a fine-tune of ``matcher`` starts from: the checkpoint
+    folder ``base``, else the shipped base (None for lightglue, whose bundled weights come with
+    the installed wheel)."""
     from adapt.checkpoints import checkpoint_weights, default_base, sha256_file
 
-    base = default_base(matcher)
+    base = base if base is not None else default_base(matcher)
     return None if base is None else sha256_file(checkpoint_weights(base))
 
 

@@ -119,11 +119,20 @@ def candidates(run: Path) -> dict[str, Path | None]:
 
 
 def reused_scores(
-    path: str | None, card: dict, split: dict, pairs_per_object: int, names: Sequence[str]
+    path: str | None,
+    card: dict,
+    split: dict,
+    pairs_per_object: int,
+    names: Sequence[str],
+    weights: dict[str, Path | None] | None = None,
 ) -> dict[str, dict]:
     """The scores of ``names`` from an earlier output ``path``, which must have scored the same
     base weights on the same tuning and validation objects at the same pairs per object (the
-    three fine-tunes of a matcher share a base, so its scores need computing once)."""
+    three fine-tunes of a matcher share a base, so its scores need computing once).
+
+    ``weights`` (``{"step N": file}``, as :func:`candidates` gives) adds the checkpoints the
+    earlier output scored from a file of the same name, so a run still training is scored step
+    by step: each call scores only the steps saved since the last."""
     if path is None:
         return {}
     earlier = json.loads(Path(path).read_text())
@@ -137,8 +146,14 @@ def reused_scores(
     for what, (theirs, ours) in same.items():
         if theirs != ours:
             raise SystemExit(f"--reuse {path}: its {what} differ ({theirs} vs {ours})")
-    return {n: {k: v for k, v in earlier["scores"][n].items() if k != "mean_gain"}
-            for n in names if n in earlier["scores"]}  # fmt: skip
+    scored = earlier["scores"]
+    same_file = [
+        n
+        for n, w in (weights or {}).items()
+        if w is not None and scored.get(n, {}).get("weights") == w.name
+    ]
+    return {n: {k: v for k, v in scored[n].items() if k != "mean_gain"}
+            for n in [*names, *same_file] if n in scored}  # fmt: skip
 
 
 def main() -> int:
@@ -153,7 +168,9 @@ def main() -> int:
     ap.add_argument(
         "--reuse",
         help="scores of a run with the same base, split and pairs "
-        "(an earlier --out): its base and --also scores are taken, not recomputed",
+        "(an earlier --out): its base and --also scores are taken, not recomputed, and so are "
+        "its scores of this run's steps from the same weights file (--reuse OUT --out OUT "
+        "scores the steps saved since)",
     )
     ap.add_argument("--out", required=True, help="JSON file for the scores")
     args = ap.parse_args()
@@ -165,8 +182,11 @@ def main() -> int:
     val = [scorer.records[i] for i in split["val"]]
     datasets = scorer.test_sets(split["tune"])
     card = json.loads((run / "card.json").read_text())
-    scores = reused_scores(args.reuse, card, split, args.pairs_per_object, ["base", *args.also])
-    models = {**candidates(run), **{name: None for name in args.also}}
+    steps = candidates(run)
+    scores = reused_scores(
+        args.reuse, card, split, args.pairs_per_object, ["base", *args.also], steps
+    )
+    models = {**steps, **{name: None for name in args.also}}
     models = {name: w for name, w in models.items() if name not in scores}
     with tempfile.TemporaryDirectory() as tmp:
         for name, weights in models.items():
@@ -179,6 +199,7 @@ def main() -> int:
             result, _ = evaluate_model(model, datasets, conf, progress=True)
             s = result.summary()
             scores[name] = {
+                "weights": weights.name if weights is not None else None,
                 "threshold": model.validated["match_threshold"] if model.validated else None,
                 "summary": s,
                 "by_subset": result.by("subset"),

@@ -30,6 +30,15 @@ variant`` train one of the two and stop, so that both can train side by side on 
         --run runs/sweep_ycb_v8/runs/omniglue-n10-9cfe6012 \\
         --split runs/sweep_ycb_v8/results.json --out runs/variant_nll025 \\
         matcher.loss.nll_balancing=0.25
+
+``--base DIR`` starts the variant from another checkpoint folder (a candidate base, e.g. one
+validated step of a longer pretraining made into a folder by
+``checkpoint_scores.checkpoint_folder``) with the original's recipe, so the two differ by their
+base alone; overrides may be added to it:
+
+    .venv/bin/python bench/finetune_variant.py --meshes ../shared/meshes/ycb \\
+        --run runs/variant_focus/original --split docs/results/ycb_sweep_v10/results.json \\
+        --base runs/stage3_more_candidate --out runs/variant_base_more
 """
 
 from __future__ import annotations
@@ -65,17 +74,20 @@ def variant_conf(card: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
     return check_values(merge(recipe_schema(), conf), recipe_checks())
 
 
-def train_variant(meshes: str, conf: dict[str, Any], folder: Path, progress: bool) -> None:
-    """Fine-tune ``conf`` into ``folder``, resuming a partial run; a finished one is kept."""
+def train_variant(
+    meshes: str, conf: dict[str, Any], folder: Path, progress: bool, base: Path | None = None
+) -> None:
+    """Fine-tune ``conf`` into ``folder`` from ``base`` (a checkpoint folder; None: the
+    matcher's shipped base), resuming a partial run; a finished one is kept."""
     from adapt.finetuning import FinetuneJob
     from adapt.sweep import run_state
 
-    state = run_state(folder, conf)
+    state = run_state(folder, conf, base)
     if state == "finished":
         print(f"reusing the finished fine-tune {folder}", flush=True)
         return
     print(f"fine-tuning into {folder}" + (" (resuming)" if state == "partial" else ""), flush=True)
-    job = FinetuneJob(meshes, conf, folder, resume=state == "partial", progress=progress)
+    job = FinetuneJob(meshes, conf, folder, base=base, resume=state == "partial", progress=progress)
     job.prepare()
     job.fit()
 
@@ -214,8 +226,19 @@ def main() -> int:
         help="train only this run and stop (with --original, to train both side by side; "
         "a later call without --only reuses them)",
     )
-    ap.add_argument("overrides", nargs="+", help="key=value: what the variant changes")
+    ap.add_argument(
+        "--base",
+        help="checkpoint folder the variant starts from instead of the original's base "
+        "(a candidate base; the original keeps the shipped one)",
+    )
+    ap.add_argument("overrides", nargs="*", help="key=value: what the variant changes")
     args = ap.parse_args()
+    if not args.overrides and not args.base:
+        ap.error("give the variant's overrides (key=value), a --base, or both")
+    base = Path(args.base) if args.base else None
+    if base is not None and not (base / "card.json").is_file():
+        raise SystemExit(f"--base {base}: not a checkpoint folder (it has no card.json)")
+    changes = [*([f"base={base}"] if base else []), *args.overrides]
 
     from checkpoint_scores import GridScorer
 
@@ -243,10 +266,12 @@ def main() -> int:
     used = set(conf["data"]["train_ids"] or []) | set(conf["data"]["val_ids"] or [])
     if used & set(tuning) or set(tuning) & set(split["test"]):
         raise SystemExit("the tuning objects overlap the training, validation or test objects")
-    (out / "overrides.json").write_text(json.dumps({"run": str(run), "overrides": args.overrides}))
+    (out / "overrides.json").write_text(
+        json.dumps({"run": str(run), "overrides": args.overrides, "base": args.base})
+    )
     variant = out / "finetune"
     if args.only != "original":
-        train_variant(args.meshes, conf, variant, args.progress)
+        train_variant(args.meshes, conf, variant, args.progress, base)
     if args.only:
         return 0
 
@@ -260,7 +285,7 @@ def main() -> int:
     }
     names = ("original", "variant")
     text = [
-        f"# {run} and its variant {' '.join(args.overrides)}",
+        f"# {run} and its variant {' '.join(changes)}",
         "",
         f"Scored on {len(tuning)} tuning objects x {args.pairs} pairs per subset "
         f"({args.recipe} recipe test renders). Changes are variant minus original, paired.",

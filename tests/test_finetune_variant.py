@@ -145,3 +145,19 @@ def test_pairs_are_grouped_by_the_original_pose_per_subset():
     assert rows[0][4].startswith("-2.0") and rows[0][6].startswith("100.0 → 0.0")
     assert rows[1][4].startswith("+5.0") and rows[1][6].startswith("0.0 → 100.0")
     assert "original rot err" in lines[0]
+
+
+def test_a_variant_needs_overrides_or_a_checkpoint_folder_as_base(tmp_path, monkeypatch, capsys):
+    from finetune_variant import main
+
+    results = tmp_path / "results.json"
+    results.write_text(json.dumps({"split": {"tune": ["a"], "test": ["b"]}}))
+    args = ["finetune_variant.py", "--meshes", str(tmp_path), "--run", str(tmp_path),
+            "--split", str(results), "--out", str(tmp_path / "out")]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", args)
+    with pytest.raises(SystemExit):
+        main()
+    assert "overrides (key=value), a --base, or both" in capsys.readouterr().err
+    monkeypatch.setattr(sys, "argv", [*args, "--base", str(tmp_path / "nothing")])
+    with pytest.raises(SystemExit, match="not a checkpoint folder"):
+        main()

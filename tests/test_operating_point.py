@@ -1,6 +1,7 @@
 """The operating-point rule (adapt.evaluation.operating_point) and its replay on tuning objects
 (bench/threshold_rule.py)."""
 
+import json
 import sys
 from pathlib import Path
 
@@ -280,3 +281,35 @@ def test_checkpoint_candidates_are_the_base_and_every_kept_step(tmp_path):
     got = candidates(tmp_path)
     assert list(got) == ["base", "step 200", "step 400"]
     assert got["base"] is None and got["step 200"].name.startswith("validated-00000200")
+
+
+def test_reused_scores_take_the_steps_scored_from_the_same_weights_file(tmp_path):
+    from checkpoint_scores import reused_scores
+
+    card = {"base": {"path": "bases/omniglue.safetensors"}}
+    (tmp_path / "card.json").write_text(json.dumps(card))
+    split = {"tune": ["a", "b"], "val": ["c"]}
+    earlier = {
+        "run": str(tmp_path), "tune_objects": ["a", "b"], "val_objects": ["c"],
+        "pairs_per_object": 16,
+        "scores": {
+            "base": {"weights": None, "threshold": 0.1, "mean_gain": {"points": 0.0}},
+            "step 200": {"weights": "validated-00000200-bb.safetensors", "threshold": 0.2},
+            "step 400": {"weights": "last-00000400-cc.safetensors", "threshold": 0.3},
+        },
+    }  # fmt: skip
+    out = tmp_path / "scores.json"
+    out.write_text(json.dumps(earlier))
+    steps = {
+        "base": None,
+        "step 200": tmp_path / "checkpoints" / "validated-00000200-bb.safetensors",
+        "step 400": tmp_path / "checkpoints" / "validated-00000400-dd.safetensors",
+        "step 600": tmp_path / "checkpoints" / "validated-00000600-dd.safetensors",
+    }
+    got = reused_scores(str(out), card, split, 16, ["base"], steps)
+    # step 400's weights file changed since (another run's), step 600 was never scored
+    assert sorted(got) == ["base", "step 200"]
+    assert "mean_gain" not in got["base"] and got["step 200"]["threshold"] == 0.2
+    assert sorted(reused_scores(str(out), card, split, 16, ["base"])) == ["base"]
+    with pytest.raises(SystemExit, match="pairs per object differ"):
+        reused_scores(str(out), card, split, 8, ["base"], steps)

@@ -621,6 +621,16 @@ def test_a_fine_tune_of_a_replaced_base_is_not_reused(tmp_path):
     (folder / "card.json").write_text(dump_json(card))
     with pytest.raises(SweepError, match="from another superglue base"):
         run_state(folder, ft)
+    # a run started from a candidate base is checked against that base, not the shipped one
+    candidate = tmp_path / "candidate"
+    candidate.mkdir()
+    (candidate / "best.safetensors").write_bytes(b"other weights")
+    card["base"]["sha256"] = base_sha256("superglue", candidate)
+    (folder / "card.json").write_text(dump_json(card))
+    assert card["base"]["sha256"] != base_sha256("superglue")
+    assert run_state(folder, ft, candidate) == "partial"
+    with pytest.raises(SweepError, match="from another superglue base"):
+        run_state(folder, ft)
 
 
 def test_a_threshold_chosen_by_another_rule_or_on_other_pairs_is_re_chosen(tmp_path):
