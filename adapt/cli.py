@@ -441,7 +441,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--export", default=None, help="then write slim fp16 weights + card here")
     p.add_argument("--evaluate", default=None, metavar="CKPT", help="only test CKPT")
     p.add_argument("--split", default="test", help="with --evaluate: test | val")
-    p.add_argument("--which", default="best", help="with --evaluate / --export: best | last")
+    p.add_argument(
+        "--which",
+        default="best",
+        help="with --evaluate / --export: best | last; with --export also step:N "
+        "(a validated step kept by train.keep_validated)",
+    )
     p.add_argument("--eval-out", default=None, help="with --evaluate: write the JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_config_args(p)

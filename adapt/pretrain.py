@@ -53,6 +53,7 @@ from adapt.megadepth import MEGADEPTH_DEFAULTS, MEGADEPTH_LABELS, MegaDepthPairs
 from adapt.models import MATCHERS, get_matcher
 from adapt.models.warm_start import lightglue_state, warm_start_from_lightglue
 from adapt.training import Trainer, load_weights, read_card, save_weights
+from adapt.training.checkpoint import read_pointer
 from adapt.training.seeding import derive_seed
 from adapt.weights import sha256_file
 from synth.config import (
@@ -615,14 +616,18 @@ def export_checkpoint(
     """Write ``dest/best.safetensors`` (``half``: float16) and ``dest/card.json`` from a run.
 
     Only these two files: no trainer state, metrics or intermediate checkpoints. ``which``:
-    the run's ``best`` weights (by its validation metric) or its ``last`` ones (when the stage
-    is judged by another measure than the one it validates on). The card is the run's card plus
-    ``stages`` (every stage of the pipeline: source, preset, steps, best, training seconds),
-    ``total_steps``, ``total_train_s`` and an ``export`` entry (source file and hashes, which
-    weights and their step, dtype).
+    the run's ``best`` weights (by its validation metric), its ``last`` ones (when the stage
+    is judged by another measure than the one it validates on), or ``step:N``, the weights of
+    validated step N that ``train.keep_validated`` kept (when that measure chose an earlier
+    step). The card is the run's card plus ``stages`` (every stage of the pipeline: source,
+    preset, steps, best, training seconds), ``total_steps``, ``total_train_s`` and an
+    ``export`` entry (source file and hashes, which weights and their step, dtype).
+
+    Raises:
+        ValueError: ``which`` is none of these, or the run kept no weights of that step.
     """
-    src = checkpoint_weights(run, which)
     card = read_card(Path(run))
+    src, step = _weights_to_export(Path(run), which, card)
     from safetensors.torch import load_file
 
     sd = load_file(str(src))
@@ -633,6 +638,8 @@ def export_checkpoint(
     path = save_weights(dest / "best.safetensors", sd, {"format": "pt", "kind": "pretrain-base"})
     card = dict(card)
     stages = list(card.get("history") or []) + [_stage_summary(card, sha256_file(src))]
+    if step is not None:  # weights of an earlier step than the run's last had that many steps
+        stages[-1]["steps"] = step
     card["stages"] = [{k: v for k, v in st.items() if k != "data"} for st in stages]
     card["total_steps"] = sum(int(st["steps"] or 0) for st in stages)
     card["total_train_s"] = round(sum(float(st["elapsed_s"] or 0) for st in stages), 1)
@@ -640,12 +647,29 @@ def export_checkpoint(
         "from": str(src),
         "from_sha256": sha256_file(src),
         "which": which,
-        "step": card.get("steps") if which == "last" else (card.get("best") or {}).get("step"),
+        "step": step,
         "dtype": "float16" if half else "float32",
         "sha256": sha256_file(path),
     }
     (dest / "card.json").write_text(json.dumps(card, indent=2, default=str) + "\n")
     return path
+
+
+def _weights_to_export(run: Path, which: str, card: Mapping[str, Any]) -> tuple[Path, int | None]:
+    """The weights file ``which`` (``best``, ``last`` or ``step:N``) of ``run``, and its step."""
+    if which == "last":
+        return checkpoint_weights(run, "last"), card.get("steps")
+    if which == "best":
+        return checkpoint_weights(run, "best"), (card.get("best") or {}).get("step")
+    number = which.removeprefix("step:")
+    if not which.startswith("step:") or not number.isdigit():
+        raise ValueError(f"--which must be best, last or step:N (a validated step), got {which!r}")
+    step = int(number)
+    kept = (read_pointer(run) or {}).get("validated") or {}
+    if str(step) not in kept or not (run / kept[str(step)]).is_file():
+        steps = ", ".join(sorted(kept, key=int)) or "none (train.keep_validated was off)"
+        raise ValueError(f"{run} kept no weights of step {step}; its validated steps: {steps}")
+    return run / kept[str(step)], step
 
 
 def format_metrics(res: Mapping[str, Any]) -> str:

@@ -410,3 +410,36 @@ def test_trained_on_names_every_stage():
         trained_on({"data": {"source": "homography", "homography": {"preset": "sh200"}}}) == "sh200"
     )
     assert trained_on({"data": {"source": "megadepth"}}) == "megadepth"
+
+
+def test_export_of_a_validated_step_kept_by_keep_validated(tmp_path):
+    """``--which step:N``: the weights of an earlier validated step (a stage judged by another
+    measure than its validation chose one), float16, with that step in the card."""
+    from safetensors.torch import load_file, save_file
+
+    from adapt.pretrain import export_checkpoint
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    weights = {step: {"w": torch.full((2, 3), float(step))} for step in (200, 400)}
+    pointer = {"step": 400, "last": "checkpoints/validated-00000400-ab.safetensors",
+               "state": "checkpoints/state-00000400-ab.pt", "validated": {}}  # fmt: skip
+    for step, sd in weights.items():
+        name = f"checkpoints/validated-{step:08d}-ab.safetensors"
+        save_file(sd, str(run / name))
+        pointer["validated"][str(step)] = name
+    (run / "checkpoint.json").write_text(json.dumps(pointer))
+    card = {"kind": "pretrain", "steps": 400, "best": {"step": 400}, "time": {"elapsed_s": 8.0}}
+    (run / "card.json").write_text(json.dumps(card))
+    export_checkpoint(run, tmp_path / "base", which="step:200")
+    got = load_file(str(tmp_path / "base" / "best.safetensors"))["w"]
+    assert got.dtype == torch.float16 and torch.equal(got, weights[200]["w"].half())
+    ecard = json.loads((tmp_path / "base" / "card.json").read_text())
+    assert ecard["export"]["which"] == "step:200" and ecard["export"]["step"] == 200
+    assert ecard["stages"][-1]["steps"] == 200 and ecard["total_steps"] == 200
+    with pytest.raises(
+        ValueError, match="kept no weights of step 300; its validated steps: 200, 400"
+    ):
+        export_checkpoint(run, tmp_path / "other", which="step:300")
+    with pytest.raises(ValueError, match="best, last or step:N"):
+        export_checkpoint(run, tmp_path / "other", which="step600")
