@@ -125,6 +125,7 @@ def reused_scores(
     pairs_per_object: int,
     names: Sequence[str],
     weights: dict[str, Path | None] | None = None,
+    out: str | None = None,
 ) -> dict[str, dict]:
     """The scores of ``names`` from an earlier output ``path``, which must have scored the same
     base weights on the same tuning and validation objects at the same pairs per object (the
@@ -132,9 +133,12 @@ def reused_scores(
 
     ``weights`` (``{"step N": file}``, as :func:`candidates` gives) adds the checkpoints the
     earlier output scored from a file of the same name, so a run still training is scored step
-    by step: each call scores only the steps saved since the last."""
-    if path is None:
-        return {}
+    by step: each call scores only the steps saved since the last. ``path`` may be missing
+    where it is ``out``, the file the call writes (the first call of such a series)."""
+    if path is None or (path == out and not Path(path).is_file()):
+        return {}  # the first of the step-by-step calls (--reuse OUT --out OUT)
+    if not Path(path).is_file():
+        raise SystemExit(f"--reuse {path}: no such file (an earlier --out of this script)")
     earlier = json.loads(Path(path).read_text())
     earlier_base = json.loads((Path(earlier["run"]) / "card.json").read_text())["base"]["path"]
     same = {
@@ -170,7 +174,7 @@ def main() -> int:
         help="scores of a run with the same base, split and pairs "
         "(an earlier --out): its base and --also scores are taken, not recomputed, and so are "
         "its scores of this run's steps from the same weights file (--reuse OUT --out OUT "
-        "scores the steps saved since)",
+        "scores the steps saved since; OUT may not exist yet)",
     )
     ap.add_argument("--out", required=True, help="JSON file for the scores")
     args = ap.parse_args()
@@ -184,7 +188,7 @@ def main() -> int:
     card = json.loads((run / "card.json").read_text())
     steps = candidates(run)
     scores = reused_scores(
-        args.reuse, card, split, args.pairs_per_object, ["base", *args.also], steps
+        args.reuse, card, split, args.pairs_per_object, ["base", *args.also], steps, args.out
     )
     models = {**steps, **{name: None for name in args.also}}
     models = {name: w for name, w in models.items() if name not in scores}

@@ -313,3 +313,8 @@ def test_reused_scores_take_the_steps_scored_from_the_same_weights_file(tmp_path
     assert sorted(reused_scores(str(out), card, split, 16, ["base"])) == ["base"]
     with pytest.raises(SystemExit, match="pairs per object differ"):
         reused_scores(str(out), card, split, 8, ["base"], steps)
+    # the first call of a step-by-step series reuses its own output, not written yet
+    first = str(tmp_path / "first.json")
+    assert reused_scores(first, card, split, 16, ["base"], steps, out=first) == {}
+    with pytest.raises(SystemExit, match="no such file"):
+        reused_scores(first, card, split, 16, ["base"], steps, out=str(out))
