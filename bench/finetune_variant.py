@@ -32,13 +32,13 @@ variant`` train one of the two and stop, so that both can train side by side on 
         matcher.loss.nll_balancing=0.25
 
 ``--base DIR`` starts the variant from another checkpoint folder (a candidate base, e.g. one
-validated step of a longer pretraining made into a folder by
-``checkpoint_scores.checkpoint_folder``) with the original's recipe, so the two differ by their
+validated step of a longer pretraining exported as a base would ship, ``adapt pretrain ...
+--resume --export DIR --which step:N``) with the original's recipe, so the two differ by their
 base alone; overrides may be added to it:
 
     .venv/bin/python bench/finetune_variant.py --meshes ../shared/meshes/ycb \\
         --run runs/variant_focus/original --split docs/results/ycb_sweep_v10/results.json \\
-        --base runs/stage3_more_candidate --out runs/variant_base_more
+        --base runs/stage3_more_candidates/step600 --out runs/variant_base_more
 """
 
 from __future__ import annotations
