@@ -149,12 +149,15 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
         build_pretrain_config,
         evaluate_checkpoint,
         export_checkpoint,
+        export_step,
         format_metrics,
         run_pretrain,
         select_matcher,
     )
 
     conf = build_pretrain_config(args.recipe, args.overrides)
+    if args.export and args.which not in ("best", "last"):
+        export_step(args.which)
     if args.images is not None:
         conf["data"]["images"], conf["data"]["source"] = args.images, "homography"
     if args.megadepth is not None:

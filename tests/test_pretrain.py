@@ -443,3 +443,11 @@ def test_export_of_a_validated_step_kept_by_keep_validated(tmp_path):
         export_checkpoint(run, tmp_path / "other", which="step:300")
     with pytest.raises(ValueError, match="best, last or step:N"):
         export_checkpoint(run, tmp_path / "other", which="step600")
+
+
+def test_a_misspelt_export_step_fails_before_training(tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = ["pretrain", "--images", str(tmp_path), "--matcher", "superglue", "--out", str(out),
+            "--quiet", "--export", str(tmp_path / "base"), "--which", "step 600"]  # fmt: skip
+    assert main(argv) != 0
+    assert "best, last or step:N" in capsys.readouterr().err and not out.exists()
