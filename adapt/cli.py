@@ -156,7 +156,7 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     )
 
     conf = build_pretrain_config(args.recipe, args.overrides)
-    if args.export and args.which not in ("best", "last"):
+    if args.export:
         export_step(args.which)
     if args.images is not None:
         conf["data"]["images"], conf["data"]["source"] = args.images, "homography"

@@ -655,13 +655,15 @@ def export_checkpoint(
     return path
 
 
-def export_step(which: str) -> int:
-    """N of an export's ``which`` = ``step:N``; checked before a run trains, so that a typo
-    fails at once rather than after the training.
+def export_step(which: str) -> int | None:
+    """N of an export's ``which`` = ``step:N``, None for ``best`` / ``last``; checked before
+    a run trains, so that a typo fails at once rather than after the training.
 
     Raises:
         ValueError: ``which`` is not ``best``, ``last`` or ``step:N``.
     """
+    if which in ("best", "last"):
+        return None
     number = which.removeprefix("step:")
     if not which.startswith("step:") or not number.isdigit():
         raise ValueError(f"--which must be best, last or step:N (a validated step), got {which!r}")
@@ -670,11 +672,11 @@ def export_step(which: str) -> int:
 
 def _weights_to_export(run: Path, which: str, card: Mapping[str, Any]) -> tuple[Path, int | None]:
     """The weights file ``which`` (``best``, ``last`` or ``step:N``) of ``run``, and its step."""
+    step = export_step(which)
     if which == "last":
         return checkpoint_weights(run, "last"), card.get("steps")
-    if which == "best":
+    if step is None:
         return checkpoint_weights(run, "best"), (card.get("best") or {}).get("step")
-    step = export_step(which)
     kept = (read_pointer(run) or {}).get("validated") or {}
     if str(step) not in kept or not (run / kept[str(step)]).is_file():
         steps = ", ".join(sorted(kept, key=int)) or "none (train.keep_validated was off)"
