@@ -82,6 +82,8 @@ LEGACY_VALUES: dict[tuple[str, str], Any] = {
     ("eval", "threshold_se"): 1.0,
     # no hard-example focus, as before the key existed
     ("data", "focus"): DATA_DEFAULTS["focus"],
+    # one lr for every trained parameter, as before the key existed
+    ("train", "lr_factors"): {},
 }
 
 

@@ -34,6 +34,7 @@ from adapt.training import (
 )
 from adapt.training import checkpoint as ckpt
 from adapt.training.engine import replay_best
+from adapt.training.optim import lr_groups
 from synth.config import ConfigError
 
 REPO = Path(__file__).resolve().parent.parent
@@ -691,6 +692,56 @@ def test_train_params_filter_and_frozen_params(tmp_path):
     frozen = TinyModel().requires_grad_(False)
     with pytest.raises(ConfigError, match="no trainable parameter"):
         select_trainable(frozen, "all")
+
+
+def test_lr_factors_groups_resume_and_errors(tmp_path):
+    groups = lr_groups(list(TinyModel().named_parameters()), {"head": 10})
+    assert [(f, [n for n, _ in g]) for f, g in groups] == [
+        (1.0, ["lin.weight", "lin.bias"]),
+        (10.0, ["head.weight", "head.bias"]),
+    ]
+    assert len(lr_groups(list(TinyModel().named_parameters()), {})) == 1
+    # the first matching entry wins (a regex entry here), and a factor of 1 joins the others
+    first = lr_groups(list(TinyModel().named_parameters()), {r".*bias": 1, "head": 3})
+    assert [(f, [n for n, _ in g]) for f, g in first] == [
+        (1.0, ["lin.weight", "lin.bias", "head.bias"]),
+        (3.0, ["head.weight"]),
+    ]
+
+    t = make(tmp_path / "x", lr_factors={"head": 10})
+    assert [g["lr"] for g in t.optimizer.param_groups] == pytest.approx([1e-2, 1e-1])
+    # ten times the lr moves the head further from the same start than one lr does
+    init = TinyModel().state_dict()
+    drift = {}
+    for name, factors in (("one", {}), ("ten", {"head": 10})):
+        make(tmp_path / name, steps=5, lr_factors=factors).fit()
+        w = weights(tmp_path / name / "last.safetensors")
+        drift[name] = {k: float((w[k] - init[k]).norm()) for k in ("lin.weight", "head.weight")}
+    assert drift["ten"]["head.weight"] > 3 * drift["one"]["head.weight"]
+
+    # a resumed run with lr_factors is the uninterrupted one, bit for bit
+    sched = {"type": "exp", "decay": 0.9, "start": 2, "warmup": 2}
+    kw = {"lr_factors": {"head": 10}, "lr_schedule": sched}
+    make(tmp_path / "full", steps=10, **kw).fit()
+    make(tmp_path / "cut", steps=4, **kw).fit()
+    make(tmp_path / "cut", steps=10, **kw).fit(resume=True)
+    full, cut = (
+        weights(tmp_path / "full" / "last.safetensors"),
+        weights(tmp_path / "cut" / "last.safetensors"),
+    )
+    assert all(torch.equal(full[k], cut[k]) for k in full)
+    with pytest.raises(TrainingError, match="resume with the lr_factors it was trained with"):
+        make(tmp_path / "cut", steps=12).fit(resume=True)
+
+    with pytest.raises(ConfigError, match="matches no trained parameter"):
+        make(tmp_path / "y", lr_factors={"decoder": 10})
+    with pytest.raises(ConfigError, match="must be a positive number"):
+        make(tmp_path / "y", lr_factors={"head": 0})
+    with pytest.raises(ConfigError, match="must be a positive number"):
+        make(tmp_path / "y", lr_factors={"head": "fast"})
+    # frozen by train_params, the head cannot have a factor
+    with pytest.raises(ConfigError, match="matches no trained parameter"):
+        make(tmp_path / "y", train_params=["lin"], lr_factors={"head": 10})
 
 
 # ----------------------------------------------------------------------------- weights helper

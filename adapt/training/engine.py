@@ -166,6 +166,8 @@ class Trainer:
     - ``train_params``: ``"all"`` or a list of module-path prefixes / full-name regexes (see
       :func:`~adapt.training.optim.select_trainable`); parameters left out get
       ``requires_grad=False`` on the model.
+    - ``lr_factors``: ``{pattern: factor}``, the lr of the parameters a pattern matches times
+      ``factor`` (:func:`~adapt.training.optim.lr_groups`), e.g. ``{"head": 10}``.
     - ``l2sp``: adds ``l2sp * sum ||w - w0||^2`` over the trained parameters, ``w0`` = their
       values when the run started (saved in the trainer state, restored on resume).
     - ``fit(resume=True)`` continues from the latest checkpoint (or starts at step 0 when there
@@ -203,6 +205,8 @@ class Trainer:
         # them strictly (no tolerance), so a fine-tune that only hurts keeps its base
         "validate_at_start": True,
         "train_params": "all",
+        # lr multipliers by parameter-name pattern, e.g. {head: 10} (optim.lr_groups); {} = none
+        "lr_factors": {},
         "l2sp": 0.0,
         "device": "auto",
         "progress": True,
@@ -394,10 +398,10 @@ class Trainer:
             self.model.load_state_dict(model_state)
         except RuntimeError as e:
             raise TrainingError(f"checkpoint weights do not fit the model: {e}") from e
+        saved_conf = {"lr_factors": {}, **st["conf"]}  # checkpoints from before lr_factors
+        compared = ("batch_size", "seed", "lr", "weight_decay", "lr_schedule", "l2sp", "lr_factors")
         changed = [
-            k
-            for k in ("batch_size", "seed", "lr", "weight_decay", "lr_schedule", "l2sp")
-            if st["conf"].get(k) != json.loads(json.dumps(c[k], default=str))
+            k for k in compared if saved_conf.get(k) != json.loads(json.dumps(c[k], default=str))
         ]
         if st.get("amp", self.amp_name) != self.amp_name:
             changed.append(f"amp ({st['amp']} -> {self.amp_name})")
@@ -407,10 +411,18 @@ class Trainer:
                 "equivalent to an uninterrupted one",
                 ", ".join(changed),
             )
+        factors = [float(g["lr_factor"]) for g in self.optimizer.param_groups]
+        saved_groups = len(st["optimizer"]["param_groups"])
+        if saved_groups != len(factors):
+            raise TrainingError(
+                f"the checkpoint's optimizer has {saved_groups} parameter group(s), this run's "
+                f"train.lr_factors make {len(factors)}: resume with the lr_factors it was "
+                f"trained with ({saved_conf['lr_factors']})"
+            )
         self.optimizer.load_state_dict(st["optimizer"])
         self.scheduler.load_state_dict(st["scheduler"])
         self.step = int(st["step"])
-        restore_conf_lr(self.optimizer, self.scheduler, c, self.step)
+        restore_conf_lr(self.optimizer, self.scheduler, c, self.step, factors)
         if self.scaler.is_enabled() and st.get("scaler"):
             self.scaler.load_state_dict(st["scaler"])
         self.best = dict(st["best"])

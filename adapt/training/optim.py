@@ -1,7 +1,8 @@
 """What training optimises and how: parameter selection, AdamW, the lr schedule, L2-SP, AMP scaler.
 
 - :func:`select_trainable`: the parameters that ``train_params`` selects (the others are frozen);
-- :func:`make_optimizer`: AdamW over them with the ``lr_schedule`` of :func:`lr_factor`;
+- :func:`make_optimizer`: AdamW over them with the ``lr_schedule`` of :func:`lr_factor`, in
+  the parameter groups of :func:`lr_groups` (``lr_factors``: a larger lr for some layers);
 - :func:`restore_conf_lr`: after loading a saved optimizer, the conf's lr / weight decay win;
 - :func:`l2sp_anchor` / :func:`l2sp_penalty`: the L2-SP regulariser towards the starting weights;
 - :func:`interpolate_weights`: a weight-space mix of the starting and the trained weights
@@ -92,13 +93,62 @@ def select_trainable(
     return chosen
 
 
+def lr_groups(
+    params: list[tuple[str, nn.Parameter]], factors: Mapping[str, float] | None
+) -> list[tuple[float, list[tuple[str, nn.Parameter]]]]:
+    """``params`` split by lr multiplier: ``[(factor, [(name, parameter), ...]), ...]``.
+
+    ``factors`` maps a parameter-name pattern (a module path prefix or a full-name regex, as in
+    :func:`select_trainable`) to the multiplier of the base lr for the parameters it matches,
+    e.g. ``{"head": 10}``: the matching head at ten times the lr of the message-passing layers.
+    The first matching entry wins; the parameters no entry matches keep factor 1 and come
+    first, so without ``factors`` there is one group, as there always was. An entry that matches
+    no trained parameter, or a factor that is not positive, is an error.
+    """
+    entries: list[tuple[str, re.Pattern | None, float]] = []
+    for pat, value in (factors or {}).items():
+        try:
+            f = float(value)
+        except (TypeError, ValueError):
+            f = float("nan")
+        if not f > 0:
+            raise ConfigError(f"lr_factors['{pat}'] must be a positive number, got {value!r}")
+        try:
+            rx: re.Pattern | None = re.compile(str(pat))
+        except re.error:
+            rx = None
+        entries.append((str(pat), rx, f))
+    groups: dict[float, list[tuple[str, nn.Parameter]]] = {1.0: []}
+    used: set[str] = set()
+    for name, p in params:
+        hit = next(((pat, f) for pat, rx, f in entries if _matches(name, pat, rx)), None)
+        if hit is not None:
+            used.add(hit[0])
+        groups.setdefault(hit[1] if hit else 1.0, []).append((name, p))
+    unused = [pat for pat, _, _ in entries if pat not in used]
+    if unused:
+        sample = ", ".join(n for n, _ in params[-6:])
+        raise ConfigError(
+            f"lr_factors entry '{unused[0]}' matches no trained parameter (train_params decides "
+            f"which are trained). Trained parameter names end like: {sample}"
+        )
+    return [(f, g) for f, g in groups.items() if g]
+
+
 def make_optimizer(
     params: list[tuple[str, nn.Parameter]], conf: Mapping[str, Any]
 ) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
-    """AdamW over ``params`` (``conf``: ``lr``, ``weight_decay``, ``lr_schedule``) and its
-    schedule, stepped once per training step (also a skipped one) by :func:`scheduler_step`."""
+    """AdamW over ``params`` (``conf``: ``lr``, ``weight_decay``, ``lr_schedule``, optional
+    ``lr_factors``, see :func:`lr_groups`) and its schedule, stepped once per training step (also
+    a skipped one) by :func:`scheduler_step`. Each parameter group records its ``lr_factor``."""
+    lr = float(conf["lr"])
     optimizer = torch.optim.AdamW(
-        [p for _, p in params], lr=float(conf["lr"]), weight_decay=float(conf["weight_decay"])
+        [
+            {"params": [p for _, p in group], "lr": lr * f, "lr_factor": f}
+            for f, group in lr_groups(params, conf.get("lr_factors"))
+        ],
+        lr=lr,
+        weight_decay=float(conf["weight_decay"]),
     )
     schedule = dict(conf["lr_schedule"])
     lr_factor(schedule, 0)  # validates the type
@@ -122,11 +172,16 @@ def restore_conf_lr(
     scheduler: torch.optim.lr_scheduler.LambdaLR,
     conf: Mapping[str, Any],
     step: int,
+    factors: list[float] | None = None,
 ) -> None:
     """After loading a saved optimizer and scheduler at ``step``: the conf's lr / weight decay
-    win over the saved ones (identical when unchanged)."""
-    scheduler.base_lrs = [float(conf["lr"]) for _ in optimizer.param_groups]
-    for g, base in zip(optimizer.param_groups, scheduler.base_lrs):
+    win over the saved ones (identical when unchanged). ``factors``: each group's lr multiplier
+    in this run (:func:`lr_groups`; all 1 when None), since a saved group from before
+    ``lr_factors`` existed does not record its own."""
+    factors = factors or [1.0] * len(optimizer.param_groups)
+    scheduler.base_lrs = [float(conf["lr"]) * f for f in factors]
+    for g, base, f in zip(optimizer.param_groups, scheduler.base_lrs, factors):
+        g["lr_factor"] = f
         g["initial_lr"] = base
         g["weight_decay"] = float(conf["weight_decay"])
         g["lr"] = base * lr_factor(conf["lr_schedule"], step)
