@@ -49,7 +49,7 @@ from adapt.recipe import (
     recipe_schema,
     threshold_pairs,
 )
-from adapt.training import Trainer, load_weights, read_card
+from adapt.training import Trainer, load_weights, lr_groups, read_card, select_trainable
 from adapt.training.checkpoint import atomic_write_text, write_card
 from synth.config import ConfigError, check_values, merge
 from synth.gt import KeypointLabeler
@@ -270,6 +270,10 @@ class FinetuneJob:
             matcher_conf = {**base_card["matcher"]["conf"], **matcher_conf}
         self.model = get_matcher(name, matcher_conf)
         self.base_entry = load_base(self.model, name, base)
+        # train_params and train.lr_factors name this model's parameters: a misspelt pattern
+        # fails here, before the renders (the trainer selects the same ones again)
+        train = conf["train"]
+        lr_groups(select_trainable(self.model, train["train_params"]), train["lr_factors"])
         fconf = dict(conf["features"])
         fconf["cache_dir"] = fconf.get("cache_dir") or str(Path(data["cache_dir"]) / "features")
         self.features = FrozenFeatures(fconf)

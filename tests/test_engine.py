@@ -29,12 +29,12 @@ from adapt.training import (
     load_checkpoint,
     load_weights,
     lr_factor,
+    lr_groups,
     read_card,
     select_trainable,
 )
 from adapt.training import checkpoint as ckpt
 from adapt.training.engine import replay_best
-from adapt.training.optim import lr_groups
 from synth.config import ConfigError
 
 REPO = Path(__file__).resolve().parent.parent

@@ -456,3 +456,21 @@ def test_focus_on_an_unknown_subset_fails_before_any_work(meshes, tmp_path):
     with pytest.raises(ConfigError, match="data.focus.subsets"):
         FinetuneJob(meshes, conf, tmp_path / "ckpt", progress=False)
     assert not (tmp_path / "cache").exists()
+
+
+@pytest.mark.parametrize(
+    "train, message",
+    [
+        ({"lr_factors": {"decoder": 10}}, "lr_factors entry 'decoder' matches no trained"),
+        ({"lr_factors": {"log_assignment": -1}}, "must be a positive number"),
+        ({"train_params": ["decoder"]}, "train_params entry 'decoder' matches no parameter"),
+    ],
+)
+def test_misnamed_parameters_fail_before_any_work(meshes, tmp_path, train, message):
+    from synth.config import ConfigError
+
+    conf = tiny_conf(tmp_path)
+    conf["train"].update(train)
+    with pytest.raises(ConfigError, match=message):
+        FinetuneJob(meshes, conf, tmp_path / "ckpt", progress=False)
+    assert not (tmp_path / "cache").exists()

@@ -18,7 +18,7 @@ from .checkpoint import (
 from .distributed import DistEnv, is_main_process
 from .engine import Trainer, TrainingError
 from .loading import StepBatchSampler
-from .optim import lr_factor, select_trainable
+from .optim import lr_factor, lr_groups, select_trainable
 
 __all__ = [
     "CheckpointError",
@@ -31,6 +31,7 @@ __all__ = [
     "load_checkpoint",
     "load_weights",
     "lr_factor",
+    "lr_groups",
     "read_card",
     "save_weights",
     "select_trainable",
