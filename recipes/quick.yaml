@@ -59,6 +59,10 @@ train:
   batch_size: 2
   lr: 3.0e-5                 # AdamW, the paper's fine-tuning lr
   train_params: all          # or a list of parameter-name prefixes, e.g. [net.transformers.8]
+  # lr multipliers by parameter-name pattern, e.g. {head: 10}. One lr for all: the Sinkhorn head
+  # at 10x gained no pose cell for OmniGlue 10 on the tuning objects, two seeds (Easy @5
+  # -0.7 +- 1.8 pooled; finetune_ycb_quick.md, session 25).
+  lr_factors: {}
   lr_schedule: {type: exp, decay: 0.999991, start: 0, warmup: 0}
   weight_decay: 0.0
   grad_clip: 1.0
