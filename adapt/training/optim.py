@@ -44,6 +44,14 @@ def lr_factor(schedule: Mapping[str, Any], step: int) -> float:
     return f
 
 
+def _regex(pattern: str) -> re.Pattern | None:
+    """``pattern`` as a regular expression, None where it is only a module path prefix."""
+    try:
+        return re.compile(pattern)
+    except re.error:
+        return None
+
+
 def _matches(name: str, pattern: str, rx: re.Pattern | None) -> bool:
     prefix = pattern.rstrip(".")
     return (
@@ -68,12 +76,7 @@ def select_trainable(
         chosen = [(n, p) for n, p in named if p.requires_grad]
     else:
         patterns = [spec] if isinstance(spec, str) else [str(s) for s in spec]
-        compiled: list[re.Pattern | None] = []
-        for pat in patterns:
-            try:
-                compiled.append(re.compile(pat))
-            except re.error:
-                compiled.append(None)
+        compiled = [_regex(pat) for pat in patterns]
         for pat, rx in zip(patterns, compiled):
             if not any(_matches(n, pat, rx) for n, _ in named):
                 sample = ", ".join(n for n, _ in named[:12]) + (" ..." if len(named) > 12 else "")
@@ -113,11 +116,7 @@ def lr_groups(
             f = float("nan")
         if not f > 0:
             raise ConfigError(f"lr_factors['{pat}'] must be a positive number, got {value!r}")
-        try:
-            rx: re.Pattern | None = re.compile(str(pat))
-        except re.error:
-            rx = None
-        entries.append((str(pat), rx, f))
+        entries.append((str(pat), _regex(str(pat)), f))
     groups: dict[float, list[tuple[str, nn.Parameter]]] = {1.0: []}
     used: set[str] = set()
     for name, p in params:
