@@ -18,9 +18,10 @@ data:
   val_pairs: {easy: 8, hard: 8}    # validation pairs per held-out object, per baseline (64 in all)
   cache_dir: cache           # renders/ and features/ are cached here and reused by reruns
   train_keypoints: 256       # train on the top 256 of the 512 keypoints (halves a CPU step)
-  # All 512 (the test count) for OmniGlue 10 on the tuning objects, two seeds: Hard +1.9 / +3.6
-  # +- 0.8 / 1.1 at 10 / 20 deg, Easy no change, twice the training time; kept at 256 under the
-  # committed sweeps, the candidate for the next one (finetune_ycb_quick.md, session 22).
+  # All 512 (the test count), tuning objects: OmniGlue 10 Hard +1.9 / +3.6 +- 0.8 / 1.1 at 10 /
+  # 20 deg (two seeds), Easy no change; SuperGlue 10 loses at seed 0, LightGlue 10 loses Hard
+  # -2.1 / -0.9 / -2.7 (SE 1.4-1.8); twice the training time. Not adopted
+  # (finetune_ycb_quick.md, sessions 22, 24 and 26).
   # Hard-example focus, off: factor 3 on the Easy pairs the base gets wrong (>= 20 deg) gained
   # no pose cell for OmniGlue 10 on the tuning objects (finetune_ycb_quick.md, session 21).
   focus: {factor: 1, min_err_deg: 20.0, subsets: null}
