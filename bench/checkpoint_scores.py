@@ -8,7 +8,9 @@ whether recipe changes (validation size, steps, lr) are worth trying, without lo
 test objects. A pretraining folder works the same way (its base is the shipped base of its
 matcher), which is how a longer pretraining stage is judged before it replaces a base;
 ``--also lightglue`` scores reference models on the same pairs (the zero-shot targets are
-ratios to LightGlue's accuracies).
+ratios to LightGlue's accuracies); ``--average 200,400,600`` also scores the mean of those
+steps' weights (checkpoint averaging), and ``--against 'step 600'`` prints each checkpoint's
+change per subset over that one's.
 
     .venv/bin/python bench/checkpoint_scores.py --meshes ../shared/meshes/ycb \\
         --split runs/sweep_ycb_v2/results.json --run runs/sweep_ycb_v2/runs/omniglue-n30-XXXX \\
@@ -29,7 +31,8 @@ import numpy as np
 from adapt.data import MatchingPairs
 from adapt.device import resolve_device
 from adapt.evaluation.evaluate import EvalResult
-from adapt.evaluation.operating_point import THRESHOLD_GRID, grid_results
+from adapt.evaluation.metrics import paired_difference
+from adapt.evaluation.operating_point import THRESHOLD_GRID, grid_results, rotation_hits
 from adapt.evaluation.pose import PoseEstimator
 from adapt.evaluation.run import (
     FeatureBank,
@@ -105,6 +108,67 @@ def mixed_checkpoint_folder(run: Path, weight: float, into: Path) -> Path:
     return checkpoint_folder(run, interpolate_weights(start, tuned, weight), into)
 
 
+def averaged_checkpoint_folder(files: Sequence[Path], run: Path, into: Path) -> Path:
+    """As :func:`checkpoint_folder`, for the uniform mean of the weights ``files`` (checkpoints
+    of one run, :func:`adapt.training.optim.average_weights`)."""
+    from safetensors.torch import load_file
+
+    from adapt.training.optim import average_weights
+
+    return checkpoint_folder(run, average_weights([load_file(str(f)) for f in files]), into)
+
+
+def averages(steps: dict[str, Path | None], spec: str) -> dict[str, list[Path]]:
+    """``{"average 200+400+600": [files]}`` for ``--average 200,400,600`` (steps of
+    :func:`candidates`; ``all``: every saved step after 0)."""
+    saved = {int(n.split()[1]): w for n, w in steps.items() if n.startswith("step ")}
+    chosen = sorted(saved) if spec == "all" else [int(x) for x in spec.split(",")]
+    missing = [k for k in chosen if k not in saved]
+    if missing or len(chosen) < 2:
+        raise SystemExit(f"--average {spec}: needs two or more saved steps of {sorted(saved)}"
+                         + (f"; not saved: {missing}" if missing else ""))  # fmt: skip
+    return {"average " + "+".join(map(str, chosen)): [saved[k] for k in chosen]}
+
+
+def weights_label(weights: Path | list[Path] | None) -> str | None:
+    """What a score records as its weights: a file name, or the files averaged."""
+    if weights is None:
+        return None
+    if isinstance(weights, list):
+        return "mean(" + ", ".join(w.name for w in weights) + ")"
+    return weights.name
+
+
+def validation_value(validated: dict | None) -> float | None:
+    """The validation mean rot acc@5/10/20 (%) at the threshold the operating-point rule chose
+    (``validated``: :func:`adapt.evaluation.operating_point` output; None: not validated)."""
+    if not validated or validated.get("match_threshold") is None:
+        return None
+    return validated["acc_mean"][str(float(validated["match_threshold"]))]
+
+
+def subset_changes(scores: dict[str, dict], against: str) -> dict[str, dict[str, dict]]:
+    """``{name: {subset: paired_difference}}``: each scored checkpoint's change in the mean rot
+    acc@5/10/20 (points) over ``against``'s on the same pairs, per subset and over ``all``
+    (the subsets come from a score that recorded them; all scores share one pair order)."""
+    labelled = [sc["subsets"] for sc in scores.values() if "subsets" in sc]
+    if against not in scores:
+        raise SystemExit(f"--against {against}: not scored ({', '.join(scores)})")
+    if not labelled:
+        raise SystemExit("--against: no score records its pairs' subsets (rescore one model)")
+    subsets = np.asarray(labelled[0])
+    ref = rotation_hits(np.array([np.inf if e is None else e for e in scores[against]["rot_err"]]))
+    out: dict[str, dict[str, dict]] = {}
+    for name, sc in scores.items():
+        hits = rotation_hits(np.array([np.inf if e is None else e for e in sc["rot_err"]]))
+        out[name] = {}
+        for subset in [*sorted(set(subsets)), "all"]:
+            m = np.ones(len(subsets), bool) if subset == "all" else subsets == subset
+            d = paired_difference(100 * ref[m], 100 * hits[m])
+            out[name][subset] = d
+    return out
+
+
 def candidates(run: Path) -> dict[str, Path | None]:
     """``{"base": None, "step N": weights}`` for every checkpoint a fine-tune kept on disk:
     the last ones, and with ``train.keep_validated`` every validated step (step 0 is the
@@ -124,17 +188,18 @@ def reused_scores(
     split: dict,
     pairs_per_object: int,
     names: Sequence[str],
-    weights: dict[str, Path | None] | None = None,
+    weights: dict[str, Path | list[Path] | None] | None = None,
     out: str | None = None,
 ) -> dict[str, dict]:
     """The scores of ``names`` from an earlier output ``path``, which must have scored the same
     base weights on the same tuning and validation objects at the same pairs per object (the
     three fine-tunes of a matcher share a base, so its scores need computing once).
 
-    ``weights`` (``{"step N": file}``, as :func:`candidates` gives) adds the checkpoints the
-    earlier output scored from a file of the same name, so a run still training is scored step
-    by step: each call scores only the steps saved since the last. ``path`` may be missing
-    where it is ``out``, the file the call writes (the first call of such a series)."""
+    ``weights`` (``{"step N": file}``, as :func:`candidates` gives, and averages of files) adds
+    the checkpoints the earlier output scored from files of the same names, so a run still
+    training is scored step by step: each call scores only the steps saved since the last.
+    ``path`` may be missing where it is ``out``, the file the call writes (the first call of
+    such a series)."""
     if path is None or (path == out and not Path(path).is_file()):
         return {}  # the first of the step-by-step calls (--reuse OUT --out OUT)
     if not Path(path).is_file():
@@ -154,7 +219,7 @@ def reused_scores(
     same_file = [
         n
         for n, w in (weights or {}).items()
-        if w is not None and scored.get(n, {}).get("weights") == w.name
+        if w is not None and scored.get(n, {}).get("weights") == weights_label(w)
     ]
     return {n: {k: v for k, v in scored[n].items() if k != "mean_gain"}
             for n in [*names, *same_file] if n in scored}  # fmt: skip
@@ -176,6 +241,24 @@ def main() -> int:
         "its scores of this run's steps from the same weights file (--reuse OUT --out OUT "
         "scores the steps saved since; OUT may not exist yet)",
     )
+    ap.add_argument(
+        "--average",
+        action="append",
+        default=[],
+        help="also score the uniform mean of these saved steps' weights, e.g. 200,400,600 "
+        "or all (every saved step after 0); repeatable",
+    )
+    ap.add_argument(
+        "--only",
+        help="score only these candidates, comma-separated names as printed ('step 600', "
+        "'average 200+400+600'; the base is always scored or reused), so that two processes "
+        "can share a run's steps",
+    )
+    ap.add_argument(
+        "--against",
+        help="also print each checkpoint's change per subset over this one's (e.g. 'step 600', "
+        "the step a run kept), paired over the same pairs",
+    )
     ap.add_argument("--out", required=True, help="JSON file for the scores")
     args = ap.parse_args()
 
@@ -186,16 +269,27 @@ def main() -> int:
     val = [scorer.records[i] for i in split["val"]]
     datasets = scorer.test_sets(split["tune"])
     card = json.loads((run / "card.json").read_text())
-    steps = candidates(run)
+    steps: dict[str, Path | list[Path] | None] = dict(candidates(run))
+    for spec in args.average:
+        steps.update(averages(candidates(run), spec))
     scores = reused_scores(
         args.reuse, card, split, args.pairs_per_object, ["base", *args.also], steps, args.out
     )
     models = {**steps, **{name: None for name in args.also}}
+    if args.only:
+        wanted = {n.strip() for n in args.only.split(",")}
+        unknown = sorted(wanted - set(models))
+        if unknown:
+            raise SystemExit(f"--only: no candidate {unknown}; the run has {sorted(models)}")
+        models = {n: w for n, w in models.items() if n in wanted | {"base"}}
     models = {name: w for name, w in models.items() if name not in scores}
     with tempfile.TemporaryDirectory() as tmp:
         for name, weights in models.items():
-            if weights is not None:
-                spec = str(checkpoint_folder(run, weights, Path(tmp) / name.replace(" ", "_")))
+            folder = Path(tmp) / name.replace(" ", "_").replace("+", "_")
+            if isinstance(weights, list):
+                spec = str(averaged_checkpoint_folder(weights, run, folder))
+            elif weights is not None:
+                spec = str(checkpoint_folder(run, weights, folder))
             else:
                 spec = card["matcher"]["name"] if name == "base" else name
             model = load_eval_model(spec, conf, bank)
@@ -203,11 +297,15 @@ def main() -> int:
             result, _ = evaluate_model(model, datasets, conf, progress=True)
             s = result.summary()
             scores[name] = {
-                "weights": weights.name if weights is not None else None,
+                "weights": weights_label(weights),
                 "threshold": model.validated["match_threshold"] if model.validated else None,
+                # the validation acc_mean at that threshold: what the trainer's rule compares
+                "validation": validation_value(model.validated),
                 "summary": s,
                 "by_subset": result.by("subset"),
                 "rot_err": [float(p["rot_err"]) for p in result.pairs],
+                "pair_ids": [p["pair_id"] for p in result.pairs],
+                "subsets": [p["subset"] for p in result.pairs],
             }
             print(name, scores[name]["threshold"], flush=True)
             for subset, sub in scores[name]["by_subset"].items():
@@ -221,6 +319,11 @@ def main() -> int:
         sc["mean_gain"] = {"points": 100 * float(d.mean()),
                            "se": 100 * float(d.std(ddof=1) / np.sqrt(len(d)))}  # fmt: skip
         print(f"{name}: mean gain {sc['mean_gain']['points']:+.1f} +- {sc['mean_gain']['se']:.1f}")
+    if args.against:
+        for name, by in subset_changes(scores, args.against).items():
+            if name != args.against:
+                changes = [f"{k} {d['mean']:+.1f} +- {d['se']:.1f}" for k, d in by.items()]
+                print(f"{name} - {args.against}: " + ", ".join(changes))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     payload = {"run": str(run), "tune_objects": split["tune"], "val_objects": split["val"],

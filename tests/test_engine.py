@@ -819,6 +819,25 @@ def test_interpolate_weights_mixes_floats_and_keeps_the_rest_from_the_fine_tune(
         interpolate_weights({"w": torch.zeros(3), "n": start["n"]}, tuned, 0.5)
 
 
+def test_average_weights_is_the_weighted_mean_of_the_floats():
+    from adapt.training.optim import average_weights
+
+    states = [{"w": torch.full((2,), float(v)), "n": torch.tensor(v)} for v in (1, 2, 6)]
+    uniform = average_weights(states)
+    assert torch.allclose(uniform["w"], torch.full((2,), 3.0))
+    assert uniform["n"].item() == 6  # not a float: taken from the last state
+    weighted = average_weights(states, [0.5, 0.5, 0.0])
+    assert torch.allclose(weighted["w"], torch.full((2,), 1.5))
+    with pytest.raises(ValueError, match="sum to 1"):
+        average_weights(states, [0.5, 0.5, 0.5])
+    with pytest.raises(ValueError, match="2 weights for 3"):
+        average_weights(states, [0.5, 0.5])
+    with pytest.raises(ValueError, match="at least one"):
+        average_weights([])
+    with pytest.raises(ValueError, match="shape: w"):
+        average_weights([{"w": torch.zeros(3), "n": torch.tensor(0)}, states[0]])
+
+
 def test_validation_history_reads_each_validated_step_once(tmp_path):
     from adapt.training.metrics_log import validation_history
 

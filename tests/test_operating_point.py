@@ -283,6 +283,59 @@ def test_checkpoint_candidates_are_the_base_and_every_kept_step(tmp_path):
     assert got["base"] is None and got["step 200"].name.startswith("validated-00000200")
 
 
+def test_checkpoint_averages_name_and_average_the_chosen_saved_steps(tmp_path):
+    import torch
+    from checkpoint_scores import averaged_checkpoint_folder, averages, weights_label
+    from safetensors.torch import load_file, save_file
+
+    ck = tmp_path / "checkpoints"
+    ck.mkdir()
+    steps: dict = {"base": None}
+    for step, value in ((200, 1.0), (400, 2.0), (600, 6.0)):
+        f = ck / f"validated-{step:08d}-aa.safetensors"
+        save_file({"w": torch.full((2,), value)}, str(f))
+        steps[f"step {step}"] = f
+    (tmp_path / "card.json").write_text(json.dumps({"operating_point": {"x": 1}}))
+    every = averages(steps, "all")
+    assert list(every) == ["average 200+400+600"]
+    assert weights_label(every["average 200+400+600"]).startswith("mean(validated-00000200")
+    two = averages(steps, "400,600")["average 400+600"]
+    folder = averaged_checkpoint_folder(two, tmp_path, tmp_path / "avg")
+    assert torch.allclose(load_file(str(folder / "best.safetensors"))["w"], torch.full((2,), 4.0))
+    assert "operating_point" not in json.loads((folder / "card.json").read_text())
+    with pytest.raises(SystemExit, match="not saved: \\[800\\]"):
+        averages(steps, "200,800")
+    with pytest.raises(SystemExit, match="two or more"):
+        averages(steps, "200")
+
+
+def test_subset_changes_are_paired_per_subset_and_overall():
+    from checkpoint_scores import subset_changes
+
+    subsets = ["easy", "easy", "hard", "hard"]
+    scores = {
+        "step 600": {"rot_err": [1.0, 30.0, 30.0, None], "subsets": subsets},
+        "average": {"rot_err": [1.0, 1.0, 30.0, 30.0]},
+    }
+    got = subset_changes(scores, "step 600")
+    assert got["average"]["easy"]["mean"] == pytest.approx(50.0)  # one pair 0 -> 100 points
+    assert got["average"]["hard"]["mean"] == 0.0 and got["average"]["all"]["n"] == 4
+    assert got["step 600"]["all"]["mean"] == 0.0
+    with pytest.raises(SystemExit, match="not scored"):
+        subset_changes(scores, "step 400")
+    with pytest.raises(SystemExit, match="subsets"):
+        subset_changes({"a": {"rot_err": [1.0]}}, "a")
+
+
+def test_validation_value_is_the_acc_mean_at_the_chosen_threshold():
+    from checkpoint_scores import validation_value
+
+    validated = {"match_threshold": 0.02, "acc_mean": {"0.01": 40.0, "0.02": 42.5}}
+    assert validation_value(validated) == 42.5
+    assert validation_value(None) is None
+    assert validation_value({"match_threshold": None, "acc_mean": {}}) is None
+
+
 def test_reused_scores_take_the_steps_scored_from_the_same_weights_file(tmp_path):
     from checkpoint_scores import reused_scores
 

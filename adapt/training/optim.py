@@ -7,6 +7,8 @@
 - :func:`l2sp_anchor` / :func:`l2sp_penalty`: the L2-SP regulariser towards the starting weights;
 - :func:`interpolate_weights`: a weight-space mix of the starting and the trained weights
   (WiSE-FT);
+- :func:`average_weights`: the weighted mean of several checkpoints of one model (e.g. the
+  validated steps of a fine-tune);
 - :func:`grad_scaler`: the fp16 loss scaler (a no-op one otherwise).
 """
 
@@ -14,7 +16,7 @@ from __future__ import annotations
 
 import re
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
@@ -212,18 +214,46 @@ def interpolate_weights(
     """
     if not 0.0 <= float(weight) <= 1.0:
         raise ValueError(f"interpolation weight must be in [0, 1], got {weight}")
-    if set(start) != set(tuned):
-        only = sorted(set(start) ^ set(tuned))
-        raise ValueError(f"start and tuned weights differ in keys: {', '.join(only[:10])}")
-    bad = [k for k in tuned if tuple(start[k].shape) != tuple(tuned[k].shape)]
-    if bad:
-        raise ValueError(f"start and tuned weights differ in shape: {', '.join(bad[:10])}")
-    w = float(weight)
+    return average_weights([start, tuned], [1.0 - float(weight), float(weight)])
+
+
+def average_weights(
+    states: Sequence[Mapping[str, Tensor]], weights: Sequence[float] | None = None
+) -> dict[str, Tensor]:
+    """``sum_i weights[i] * states[i]``, key by key; ``weights`` default to uniform (1 / n each).
+
+    Averaging checkpoints of one training run (the validated steps of a fine-tune, as in
+    stochastic weight averaging, Izmailov et al., UAI 2018) lowers the variance that comes from
+    which step happens to be kept. Floating-point tensors are summed in float32 and returned in
+    the last state's dtype; other tensors (counters, masks) are taken from the last state.
+
+    Raises:
+        ValueError: no states, weights that are negative, do not sum to 1 or do not match the
+            states in number, or states that differ in keys or shapes.
+    """
+    if not states:
+        raise ValueError("average_weights needs at least one state dict")
+    n = len(states)
+    w = [1.0 / n] * n if weights is None else [float(x) for x in weights]
+    if len(w) != n:
+        raise ValueError(f"{len(w)} weights for {n} state dicts")
+    if min(w) < 0.0 or abs(sum(w) - 1.0) > 1e-6:
+        raise ValueError(f"weights must be >= 0 and sum to 1, got {w}")
+    last = states[-1]
+    for i, state in enumerate(states[:-1]):
+        if set(state) != set(last):
+            only = sorted(set(state) ^ set(last))
+            keys = ", ".join(only[:10])
+            raise ValueError(f"state dict {i} differs from the last in keys: {keys}")
+        bad = [k for k in last if tuple(state[k].shape) != tuple(last[k].shape)]
+        if bad:
+            keys = ", ".join(bad[:10])
+            raise ValueError(f"state dict {i} differs from the last in shape: {keys}")
     out = {}
-    for k, t in tuned.items():
+    for k, t in last.items():
         if t.is_floating_point():
-            mixed = (1.0 - w) * start[k].float() + w * t.float()
-            out[k] = mixed.to(t.dtype)
+            total = sum(wi * s[k].float() for wi, s in zip(w, states, strict=True))
+            out[k] = total.to(t.dtype)
         else:
             out[k] = t.clone()
     return out
