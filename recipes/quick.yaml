@@ -79,7 +79,7 @@ train:
   # Keep the weights of every validated step (about 50 MB each for OmniGlue / SuperGlue), so
   # that a change of the validation rule can choose among them without training again.
   # Their average instead of one of them (OmniGlue 30, LightGlue 10, SuperGlue 10 on the tuning
-  # objects): Easy +0.7 +- 1.0, Hard -1.4 +- 0.6 against the kept step; not adopted
+  # objects): Easy +0.7 +- 0.9, Hard -0.8 +- 0.5 against the kept step; not adopted
   # (checkpoint_selection.md, session 27).
   keep_validated: true
   log_every: 10
