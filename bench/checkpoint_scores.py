@@ -122,7 +122,10 @@ def averages(steps: dict[str, Path | None], spec: str) -> dict[str, list[Path]]:
     """``{"average 200+400+600": [files]}`` for ``--average 200,400,600`` (steps of
     :func:`candidates`; ``all``: every saved step after 0)."""
     saved = {int(n.split()[1]): w for n, w in steps.items() if n.startswith("step ")}
-    chosen = sorted(saved) if spec == "all" else [int(x) for x in spec.split(",")]
+    try:
+        chosen = sorted(saved) if spec == "all" else [int(x) for x in spec.split(",")]
+    except ValueError:
+        raise SystemExit(f"--average {spec}: give steps as 200,400,600 or all") from None
     missing = [k for k in chosen if k not in saved]
     if missing or len(chosen) < 2:
         raise SystemExit(f"--average {spec}: needs two or more saved steps of {sorted(saved)}"
@@ -157,10 +160,14 @@ def subset_changes(scores: dict[str, dict], against: str) -> dict[str, dict[str,
     if not labelled:
         raise SystemExit("--against: no score records its pairs' subsets (rescore one model)")
     subsets = np.asarray(labelled[0])
-    ref = rotation_hits(np.array([np.inf if e is None else e for e in scores[against]["rot_err"]]))
+
+    def hits_of(score: dict) -> np.ndarray:
+        return rotation_hits(np.array([np.inf if e is None else e for e in score["rot_err"]]))
+
+    ref = hits_of(scores[against])
     out: dict[str, dict[str, dict]] = {}
     for name, sc in scores.items():
-        hits = rotation_hits(np.array([np.inf if e is None else e for e in sc["rot_err"]]))
+        hits = hits_of(sc)
         out[name] = {}
         for subset in [*sorted(set(subsets)), "all"]:
             m = np.ones(len(subsets), bool) if subset == "all" else subsets == subset
@@ -264,25 +271,29 @@ def main() -> int:
 
     split = json.loads(Path(args.split).read_text())["split"]
     run = Path(args.run)
-    scorer = GridScorer(args.recipe, args.meshes, args.pairs_per_object)
-    conf, bank = scorer.conf, scorer.bank
-    val = [scorer.records[i] for i in split["val"]]
-    datasets = scorer.test_sets(split["tune"])
     card = json.loads((run / "card.json").read_text())
-    steps: dict[str, Path | list[Path] | None] = dict(candidates(run))
+    # the options are checked against the run's checkpoints before any rendering or scoring
+    saved = candidates(run)
+    steps: dict[str, Path | list[Path] | None] = dict(saved)
     for spec in args.average:
-        steps.update(averages(candidates(run), spec))
-    scores = reused_scores(
-        args.reuse, card, split, args.pairs_per_object, ["base", *args.also], steps, args.out
-    )
+        steps.update(averages(saved, spec))
     models = {**steps, **{name: None for name in args.also}}
+    if args.against and args.against not in models:
+        raise SystemExit(f"--against {args.against}: no candidate of that name ({sorted(models)})")
     if args.only:
         wanted = {n.strip() for n in args.only.split(",")}
         unknown = sorted(wanted - set(models))
         if unknown:
             raise SystemExit(f"--only: no candidate {unknown}; the run has {sorted(models)}")
         models = {n: w for n, w in models.items() if n in wanted | {"base"}}
+    scores = reused_scores(
+        args.reuse, card, split, args.pairs_per_object, ["base", *args.also], steps, args.out
+    )
     models = {name: w for name, w in models.items() if name not in scores}
+    scorer = GridScorer(args.recipe, args.meshes, args.pairs_per_object)
+    conf, bank = scorer.conf, scorer.bank
+    val = [scorer.records[i] for i in split["val"]]
+    datasets = scorer.test_sets(split["tune"])
     with tempfile.TemporaryDirectory() as tmp:
         for name, weights in models.items():
             folder = Path(tmp) / name.replace(" ", "_").replace("+", "_")
@@ -319,16 +330,16 @@ def main() -> int:
         sc["mean_gain"] = {"points": 100 * float(d.mean()),
                            "se": 100 * float(d.std(ddof=1) / np.sqrt(len(d)))}  # fmt: skip
         print(f"{name}: mean gain {sc['mean_gain']['points']:+.1f} +- {sc['mean_gain']['se']:.1f}")
-    if args.against:
-        for name, by in subset_changes(scores, args.against).items():
-            if name != args.against:
-                changes = [f"{k} {d['mean']:+.1f} +- {d['se']:.1f}" for k, d in by.items()]
-                print(f"{name} - {args.against}: " + ", ".join(changes))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     payload = {"run": str(run), "tune_objects": split["tune"], "val_objects": split["val"],
                "pairs_per_object": args.pairs_per_object, "scores": scores}  # fmt: skip
     out.write_text(json.dumps(payload, indent=1))
+    if args.against:
+        for name, by in subset_changes(scores, args.against).items():
+            if name != args.against:
+                changes = [f"{k} {d['mean']:+.1f} +- {d['se']:.1f}" for k, d in by.items()]
+                print(f"{name} - {args.against}: " + ", ".join(changes))
     return 0
 
 
