@@ -24,6 +24,7 @@ import numpy as np
 from synth import dataset as ds
 from synth.cameras import CameraPair, CameraSampler, parse_baseline
 from synth.config import Check, check_values, merge, prefixed
+from synth.effects import CameraEffects
 from synth.gt import correspondence_field
 from synth.meshes import LoadedMesh, MeshError, MeshRecord, load_mesh, scan_meshes
 from synth.outputs import check_output_dir, write_failure
@@ -40,6 +41,7 @@ DEFAULT_RENDER_CONF = {
     "camera": CameraSampler.default_conf,
     "lighting": LightingSampler.default_conf,
     "background": BackgroundSampler.default_conf,
+    "effects": CameraEffects.default_conf,
     # A pair is resampled while fewer view-0 pixels than this are visible in view 1.
     "min_correspondences": 2000,
     "max_attempts": 10,
@@ -59,6 +61,7 @@ RENDER_CHECKS = {
     **prefixed("camera.", CameraSampler.conf_checks),
     **prefixed("lighting.", LightingSampler.conf_checks),
     **prefixed("background.", BackgroundSampler.conf_checks),
+    **prefixed("effects.", CameraEffects.conf_checks),
 }
 
 
@@ -77,6 +80,9 @@ def normalise_render_conf(conf: dict | None) -> dict:
 #: reused as if it held the same pairs.
 SEED_SCHEME = 2
 
+#: The second word of the seed of a pair's camera-effect draws (the first is the pair's seed).
+EFFECTS_STREAM = 1
+
 
 #: Render keys added after datasets were rendered without them, with the value that renders
 #: what those datasets hold. At that value a key is left out of a render's identity, so folders,
@@ -91,6 +97,12 @@ def drop_legacy_render_values(conf: Mapping[str, Any]) -> dict[str, Any]:
     for (section, key), value in LEGACY_RENDER_VALUES.items():
         if isinstance(out.get(section), dict) and out[section].get(key) == value:
             out[section].pop(key)
+    # camera effects that are all off render what renders made before them hold
+    effects = out.get("effects")
+    if isinstance(effects, Mapping) and not any(
+        float(e.get("prob", 0)) > 0 for e in effects.values() if isinstance(e, Mapping)
+    ):
+        out.pop("effects")
     return out
 
 
@@ -196,6 +208,7 @@ class PairRenderer:
         self.cameras = CameraSampler(conf["camera"])
         self.lighting = LightingSampler(conf["lighting"])
         self.backgrounds = BackgroundSampler(conf["background"])
+        self.effects = CameraEffects(conf.get("effects"))
         cam = conf["camera"]
         self.renderer = Renderer(cam["width"], cam["height"], platform=conf["platform"])
         self._meshes: OrderedDict[str, LoadedMesh] = OrderedDict()
@@ -244,6 +257,12 @@ class PairRenderer:
             )
             return PairResult(pid, record.mesh_id, False, reason, timings=dict(timings))
 
+        t = time.perf_counter()
+        if self.effects.enabled:
+            # their own draws, after the pair is accepted: effects change no camera or light
+            fx_rng = np.random.default_rng([seed, EFFECTS_STREAM])
+            views = [(self.effects.apply(fx_rng, img), out) for img, out in views]
+        timings["effects"] += time.perf_counter() - t
         t = time.perf_counter()
         rec = ds.PairRecord(
             pair_id=pid,

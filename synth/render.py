@@ -604,8 +604,13 @@ class BackgroundSampler:
     """Backgrounds to composite behind the object.
 
     kind: "black", "white", "noise" (multi-scale smooth noise) or "images" (random crops of the
-    images in ``image_dir``, resized to the output size).
+    images in ``image_dir``, resized to the output size). ``image_dir: debian`` takes the photos
+    of Debian's wallpaper packages (:mod:`synth.photos`, ``make pretrain-data``).
     """
+
+    #: Debian's wallpapers are shrunk to this longer side once and kept decoded (5120 px ones
+    #: took longer to decode than a view takes to render); a folder's images up to it are kept
+    MAX_SIDE = 1600
 
     default_conf = {"kind": "black", "image_dir": None}
     KINDS = ("black", "white", "noise", "images")
@@ -617,9 +622,15 @@ class BackgroundSampler:
         if kind not in self.KINDS:
             raise ValueError(f"background kind '{kind}' is unknown; choose one of {self.KINDS}")
         self.images: list[Path] = []
+        self._decoded: dict[Path, np.ndarray] = {}
         if kind == "images":
             if not self.conf["image_dir"]:
                 raise ValueError("background kind 'images' needs image_dir")
+            if self.conf["image_dir"] == "debian":
+                from synth.photos import debian_photos
+
+                self.images = debian_photos(strict=True)
+                return
             folder = Path(self.conf["image_dir"]).expanduser()
             if not folder.is_dir():
                 raise FileNotFoundError(f"background image_dir {folder} does not exist")
@@ -657,10 +668,20 @@ class BackgroundSampler:
         import cv2
 
         path = self.images[int(rng.integers(len(self.images)))]
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        img = self._decoded.get(path)
         if img is None:
-            raise OSError(f"could not read background image {path}")
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+            img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if img is None:
+                raise OSError(f"could not read background image {path}")
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+            scale = self.MAX_SIDE / max(img.shape[:2])
+            if scale < 1 and self.conf["image_dir"] == "debian":
+                # only the Debian corpus: a folder's crops stay those of its images as they are
+                size = (round(img.shape[1] * scale), round(img.shape[0] * scale))
+                img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+                scale = 1.0
+            if scale >= 1:  # kept decoded where small enough
+                self._decoded[path] = img
         h, w = img.shape[:2]
         # Largest crop with the output aspect ratio, scaled down by a random factor.
         scale = min(h / height, w / width) * rng.uniform(0.5, 1.0)
