@@ -117,6 +117,8 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
     conf = build_config(args.recipe, args.overrides, matcher=args.matcher)
     if args.instances is not None:
         conf["data"]["instances"] = args.instances
+    if args.val_photos is not None:
+        conf["data"]["val_photos"] = args.val_photos
     out = args.out or f"checkpoints/{conf['matcher']['name']}-{Path(args.meshes).name}-" + (
         f"{conf['data']['instances']}"
     )
@@ -164,6 +166,8 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
         conf["data"]["megadepth"]["root"], conf["data"]["source"] = args.megadepth, "megadepth"
     if args.scenes is not None:
         conf["data"]["scenes"]["root"], conf["data"]["source"] = args.scenes, "scenes"
+    if args.val_photos is not None:
+        conf["photos"]["val"] = args.val_photos
     if args.evaluate is not None:
         res = evaluate_checkpoint(args.evaluate, conf, split=args.split, which=args.which,
                                   progress=not args.quiet)  # fmt: skip
@@ -281,7 +285,10 @@ def _eval_flags(args: argparse.Namespace) -> list[str]:
     if getattr(args, "baseline", None) is not None:
         extra.append(f"eval.baselines={args.baseline}")
     if getattr(args, "pairs_per_object", None) is not None:
-        extra.append(f"eval.pairs_per_object={args.pairs_per_object}")
+        # eval --photos draws photo pairs: its count is photos.pairs_per_object
+        photos = args.command == "eval" and getattr(args, "photos", None) is not None
+        section = "photos" if photos else "eval"
+        extra.append(f"{section}.pairs_per_object={args.pairs_per_object}")
     if getattr(args, "background", None) is not None:
         extra.append(f"render.background.kind={args.background}")
     if getattr(args, "device", None) is not None:
@@ -325,7 +332,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         prepare_sweep(args.meshes, conf, args.out, progress=not args.quiet)
         print("prepared: test, validation and training pairs and their features are cached")
         return 0
-    run_sweep(args.meshes, conf, args.out, progress=not args.quiet)
+    run_sweep(args.meshes, conf, args.out, progress=not args.quiet, photos=args.photos)
     print(f"report: {Path(args.out) / 'table.md'}")
     return 0
 
@@ -421,6 +428,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--instances", type=int, default=None, help="number of training instances")
     p.add_argument("--out", default=None, help="output folder (default checkpoints/NAME)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument(
+        "--val-photos",
+        default=None,
+        help="folder of posed photos of your domain (COLMAP text models, one per object): the "
+        "kept checkpoint and the match threshold are chosen on them instead of on rendered "
+        "validation objects (data.val_photos; pairs: data.val_photo_pairs)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_config_args(p)
     p.set_defaults(func=_cmd_finetune, recipe="quick")
@@ -444,6 +458,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--base", default=None, help="checkpoint folder of a previous stage")
     p.add_argument("--out", default=None, help="output folder (default runs/pretrain/NAME-STAGE)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument(
+        "--val-photos", default=None,
+        help="posed photos (COLMAP text models, one per object) scored at every validation: "
+        "photos_acc_mean beside the render metrics (photos.val; keep the best step on them "
+        "with train.best_metric=photos_acc_mean)",
+    )  # fmt: skip
     p.add_argument("--export", default=None, help="then write slim fp16 weights + card here")
     p.add_argument("--evaluate", default=None, metavar="CKPT", help="only test CKPT")
     p.add_argument("--split", default="test", help="with --evaluate: test | val")
@@ -513,7 +533,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--baseline", default=None, help="subsets, e.g. easy,hard (default) or easy,30,50"
     )
-    p.add_argument("--pairs-per-object", type=int, default=None, help="test pairs per object")
+    p.add_argument(
+        "--pairs-per-object", type=int, default=None,
+        help="test pairs per object and subset (with --photos: photo pairs, "
+        "photos.pairs_per_object, default 30)",
+    )  # fmt: skip
     p.add_argument(
         "--background", default=None, help="black (plain, as GSO) | noise | white | images"
     )
@@ -533,6 +557,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--meshes", required=True, help="folder of target-domain meshes")
     p.add_argument("--out", default="report", help="sweep folder (default report/)")
+    p.add_argument(
+        "--photos",
+        default=None,
+        help="also score every row on these posed photos (COLMAP text models, one per "
+        "object; photos.pairs_per_object per subset): a second table beside the renders'",
+    )
     p.add_argument("--baseline", default=None, help="subsets, e.g. easy,hard (default)")
     p.add_argument("--pairs-per-object", type=int, default=None, help="test pairs per object")
     p.add_argument("--background", default=None, help="black | noise | white | images")
@@ -688,7 +718,14 @@ def main(argv: list[str] | None = None) -> int:
     only with ``--debug``): exit 2 for bad input, 1 for a failure of the run, 130 on Ctrl-C."""
     configure_cpu_runtime()
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, rest = parser.parse_known_args(argv)
+    # key=value overrides go anywhere on the line (argparse takes them as positionals only
+    # where no option is between them and the command)
+    stray = [a for a in rest if a.startswith("-") or "=" not in a]
+    if stray or (rest and not hasattr(args, "overrides")):
+        parser.error(f"unrecognized arguments: {' '.join(stray or rest)}")
+    if rest:
+        args.overrides = [*args.overrides, *rest]
     try:
         if getattr(args, "threads", None) is not None:
             _set_threads(args.threads)

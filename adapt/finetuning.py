@@ -5,7 +5,8 @@
 2. render training and validation pairs with ``synth`` (cached: reruns reuse them);
 3. compute the frozen features once (feature cache);
 4. fine-tune only the matcher (the extractor and DINOv2 stay frozen, in eval mode);
-5. validate on the held-out instances every ``train.val_every`` steps, keep the best;
+5. validate on the held-out instances every ``train.val_every`` steps, keep the best (or, with
+   ``data.val_photos`` / ``--val-photos``, on posed photos of the target domain);
 6. write ``best``/``last`` safetensors and a JSON card into the output folder.
 """
 
@@ -38,6 +39,7 @@ from adapt.evaluation.operating_point import (
     choose_match_threshold,
     rule_text,
 )
+from adapt.evaluation.photo_pairs import photo_set_spec
 from adapt.evaluation.pose import PoseEstimator
 from adapt.models import MATCHERS, get_matcher
 from adapt.protocol import Protocol, make_protocol, scored_pairs_spec
@@ -136,6 +138,8 @@ def select_instances(
         if len(val) < wanted:
             log.warning("only %d of data.val_instances=%d validation objects are left after "
                         "the %d training objects", len(val), wanted, len(train))  # fmt: skip
+    if data.get("val_photos"):
+        return train, []  # validated on photos: no rendered validation object
     if not val:
         log.warning("no validation objects (data.val_instances=0): the 'best' checkpoint is "
                     "chosen by training loss")  # fmt: skip
@@ -210,6 +214,48 @@ def focus_counts(rows: Sequence[Mapping[str, Any]], focus: Mapping[str, Any]) ->
     ]
 
 
+def photo_model_hashes(photos: str | Path) -> dict[str, str]:
+    """``{object: sha256}`` of the COLMAP models under ``photos`` (``data.val_photos``).
+
+    Raises:
+        FinetuneError: no such folder or no model in it, with what to pass instead.
+    """
+    from adapt.colmap import ColmapError
+    from adapt.evaluation.photo_pairs import PhotoPairs
+
+    if not Path(photos).is_dir():
+        raise FinetuneError(
+            f"--val-photos {photos} (data.val_photos) is not a folder; pass a folder of COLMAP "
+            "text models, one per object (see README, Real photos)"
+        )
+    try:
+        return PhotoPairs.hashes_of(photos)
+    except ColmapError as e:
+        raise FinetuneError(f"--val-photos {photos} (data.val_photos): {e}") from e
+
+
+def photo_validation_pairs(conf: Mapping[str, Any], features: FrozenFeatures) -> Any:
+    """The :class:`adapt.evaluation.photos.PhotoPairs` of ``data.val_photos``: per object and
+    baseline of ``data.val_photo_pairs`` up to that many pairs, drawn by ``photos.seed``.
+
+    Raises:
+        FinetuneError: no photo pair of any object lies in those baselines.
+    """
+    from adapt.evaluation.photo_pairs import PhotoPairs
+
+    data = conf["data"]
+    wanted = {k: int(v) for k, v in data["val_photo_pairs"].items() if int(v) > 0}
+    pairs = PhotoPairs(data["val_photos"], features, list(wanted), wanted,
+                       conf["photos"]["max_size"], conf["photos"]["seed"])  # fmt: skip
+    if not len(pairs):
+        raise FinetuneError(
+            f"no photo pair under --val-photos {data['val_photos']} has a relative rotation in "
+            f"the baselines of data.val_photo_pairs ({', '.join(wanted) or 'none'}); photograph "
+            "the objects from more directions or set data.val_photo_pairs"
+        )
+    return pairs
+
+
 # ----------------------------------------------------------------------------- main entry
 class FinetuneJob:
     """One fine-tuning run, in three stages so that bad input fails before any long work.
@@ -267,6 +313,10 @@ class FinetuneJob:
         for msg in self.skipped.values():
             log.warning("skipping: %s", msg)
         self.train_objs, self.val_objs = select_instances(loadable, data)
+        #: data.val_photos: the photo models that validate (checked before any work)
+        self.val_photos: dict[str, str] | None = None
+        if data["val_photos"]:
+            self.val_photos = photo_model_hashes(data["val_photos"])
         threshold_pairs(data)  # a misspelt baseline fails here, not after training
         focused = data["focus"]["subsets"]
         if focused is not None and (
@@ -312,7 +362,9 @@ class FinetuneJob:
             self.meshes, self.train_objs, conf["render"], data["pairs"], cache, self.progress
         )
         val_sets = []
-        if self.val_objs:
+        if self.val_photos is not None:
+            self.val_pairs = photo_validation_pairs(conf, self.features)
+        elif self.val_objs:
             # Other seeds than training, so validation never sees a training view.
             val_sets = render_sets(
                 self.meshes, self.val_objs, conf["render"], data["val_pairs"], cache,
@@ -324,7 +376,9 @@ class FinetuneJob:
         )
         if len(self.train_pairs) == 0:
             raise FinetuneError("no training pairs could be rendered; see the warnings above")
-        self.val_pairs = MatchingPairs(val_sets, self.features, labeler)
+        if self.val_photos is None:
+            self.val_pairs = MatchingPairs(val_sets, self.features, labeler)
+        assert self.val_pairs is not None
         self.train_pairs.precompute(self.progress, desc="features (train)")
         if len(self.val_pairs):
             self.val_pairs.precompute(self.progress, desc="features (val)")
@@ -406,26 +460,54 @@ class FinetuneJob:
                 "val": [r.mesh_id for r in self.val_objs],
             },
             "pairs": {"train": len(self.train_pairs or []), "val": len(self.val_pairs or [])},
+            "validation": self.validation_source(),
             **({"focus": self.focus} if self.focus else {}),
             "skipped_meshes": self.skipped,
             "protocol": self.validation_protocol().to_json(),
         }
 
+    def validation_source(self) -> dict[str, Any]:
+        """What chooses ``best`` and the operating point, for the card: rendered validation
+        objects, or the posed photos of ``data.val_photos`` (their models' hashes)."""
+        data = self.conf["data"]
+        if self.val_photos is None:
+            return {"source": "renders", "objects": [r.mesh_id for r in self.val_objs]}
+        return {
+            "source": "photos",
+            "photos": str(data["val_photos"]),
+            "objects": sorted(self.val_photos),
+            "models_sha256": self.val_photos,
+            "pairs_per_object": dict(data["val_photo_pairs"]),
+            "photos_conf": dict(self.conf["photos"]),
+        }
+
+    def validation_objects(self) -> list[str]:
+        """The objects that validate: rendered mesh ids or photo models."""
+        if self.val_photos is not None:
+            return sorted(self.val_photos)
+        return sorted(r.mesh_id for r in self.val_objs)
+
     def validation_protocol(self) -> Protocol:
         """The protocol (:mod:`adapt.protocol`) of the validation that picks ``best``."""
         conf = self.conf
         pose = conf["eval"]["pose"]
-        val_set = scored_pairs_spec(
-            conf["render"], list(conf["data"]["val_pairs"]), dict(conf["data"]["val_pairs"]),
-            VAL_SEED_OFFSET,
-        )  # fmt: skip
+        if self.val_photos is not None:
+            val_set = photo_set_spec(
+                self.val_photos, list(conf["data"]["val_photo_pairs"]),
+                dict(conf["data"]["val_photo_pairs"]), conf["photos"],
+            )  # fmt: skip
+        else:
+            val_set = scored_pairs_spec(
+                conf["render"], list(conf["data"]["val_pairs"]), dict(conf["data"]["val_pairs"]),
+                VAL_SEED_OFFSET,
+            )  # fmt: skip
         validated = None
         if conf["eval"]["val_threshold"] == "grid":
             validated = {
                 "rule": f"{rule_text(conf['eval']['threshold_se'])}, for every validated "
                 "checkpoint",
                 "grid": [float(t) for t in THRESHOLD_GRID],
-                "val_objects": sorted(r.mesh_id for r in self.val_objs),
+                "val_objects": self.validation_objects(),
             }
         return make_protocol(
             self.features.conf, self.name, self.model.conf, pose,
@@ -465,7 +547,9 @@ class FinetuneJob:
         conf = self.conf
         wanted = threshold_pairs(conf["data"])
         pairs = self.val_pairs
-        if wanted != threshold_pairs({"val_pairs": conf["data"]["val_pairs"]}):
+        if self.val_photos is not None:
+            wanted = dict(conf["data"]["val_photo_pairs"])  # all the photo pairs there are
+        elif wanted != threshold_pairs({"val_pairs": conf["data"]["val_pairs"]}):
             sets = render_sets(
                 self.meshes, self.val_objs, conf["render"], wanted, Path(conf["data"]["cache_dir"]),
                 self.progress, seed_offset=VAL_SEED_OFFSET,
@@ -477,8 +561,9 @@ class FinetuneJob:
             self.model, pairs, self.device, PoseEstimator(conf["eval"]["pose"]),
             n_se=conf["eval"]["threshold_se"],
         )  # fmt: skip
-        chosen["val_objects"] = sorted(r.mesh_id for r in self.val_objs)
+        chosen["val_objects"] = self.validation_objects()
         chosen["pairs_per_object"] = wanted
+        chosen["source"] = self.validation_source()["source"]
         card = read_card(self.out)
         card["operating_point"] = chosen
         write_card(self.out, card)

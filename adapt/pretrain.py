@@ -134,6 +134,16 @@ def pretrain_schema() -> dict[str, Any]:
         "init": {"source": "scratch", "weights": None},
         "train": {**Trainer.default_conf, "best_metric": "f1", "best_mode": "max"},
         "eval": {"batch_size": 8},
+        # Posed photos (COLMAP text models, one per object; `--val-photos`) scored at every
+        # validation beside the pairs of the stage: pose accuracy at the threshold the
+        # fine-tunes' rule picks on them (photos_acc_mean, ...), a curve beside the render
+        # curves; train.best_metric=photos_acc_mean keeps the step that does best on them.
+        "photos": {
+            "val": None,
+            "pairs": {"easy": 30, "hard": 30},  # per object and subset (fewer where fewer)
+            "max_size": 1024,
+            "seed": 0,
+        },
     }
 
 
@@ -487,6 +497,9 @@ class PretrainJob:
                 "is none; set features.guidance.name=dinov2 or matcher.guidance=none"
             )
         self.device = resolve_device(conf["train"]["device"])
+        self.photo_pairs = None
+        if conf["photos"]["val"]:
+            self.photo_pairs = validation_photos(conf["photos"], self.features)
         self.sets, self.data_desc = build_sets(conf, self.features, ("train", "val"), progress)
         if len(self.sets["train"]) == 0:
             raise PretrainError("no training pairs (check pairs_per_image and the image split)")
@@ -500,10 +513,13 @@ class PretrainJob:
         return self.sets["val"]
 
     def prepare(self) -> None:
-        """Compute the frozen features of every training and validation pair (cached)."""
+        """Compute the frozen features of every training and validation pair (cached), and
+        of the validation photos (``photos.val``)."""
         self.train_pairs.precompute(self.progress, desc="features (train)")
         if len(self.val_pairs):
             self.val_pairs.precompute(self.progress, desc="features (val)")
+        if self.photo_pairs is not None:
+            self.photo_pairs.precompute(self.progress, desc="features (photos)")
 
     def card(self) -> dict[str, Any]:
         return {
@@ -512,18 +528,28 @@ class PretrainJob:
             "data": self.data_desc,
             "history": self.history,
             "recipe": self.conf,
-        }
+            **({"val_photos": {"path": str(self.conf["photos"]["val"]),
+                               "models_sha256": self.photo_pairs.model_hashes(),
+                               "pairs": len(self.photo_pairs)}}
+               if self.photo_pairs is not None else {}),
+        }  # fmt: skip
 
     def validate_fn(self):
+        """``validate(model)``: match metrics on the stage's validation pairs and, with
+        ``photos.val``, pose accuracy on the photos (``photos_*``, :func:`photo_metrics`)."""
         pairs, bs = self.val_pairs, int(self.conf["eval"]["batch_size"])
 
         def validate(model) -> dict[str, float]:
-            return match_metrics(model, pairs, self.device, bs)
+            out = match_metrics(model, pairs, self.device, bs) if len(pairs) else {}
+            if self.photo_pairs is not None:
+                out.update(photo_metrics(model, self.photo_pairs, self.device))
+            return out
 
         return validate
 
     def fit(self) -> dict[str, Any]:
-        validate = self.validate_fn() if len(self.val_pairs) else None
+        has_val = len(self.val_pairs) or self.photo_pairs is not None
+        validate = self.validate_fn() if has_val else None
         train_conf = dict(self.conf["train"])
         if not self.progress:
             train_conf["progress"] = False
@@ -533,6 +559,57 @@ class PretrainJob:
             train_conf, self.model, self.train_pairs, collate, self.out, validate, self.card()
         )
         return trainer.fit(resume=self.resume)
+
+
+def validation_photos(photos: Mapping[str, Any], features: Any) -> Any:
+    """The :class:`adapt.evaluation.photo_pairs.PhotoPairs` of ``photos.val``.
+
+    Raises:
+        PretrainError: no such folder, no COLMAP model in it, or no pair in the subsets.
+    """
+    from adapt.colmap import ColmapError
+    from adapt.evaluation.photo_pairs import PhotoPairs
+
+    wanted = {k: int(v) for k, v in photos["pairs"].items() if int(v) > 0}
+    try:
+        pairs = PhotoPairs(photos["val"], features, list(wanted), wanted, photos["max_size"],
+                           photos["seed"])  # fmt: skip
+    except ColmapError as e:
+        raise PretrainError(f"--val-photos (photos.val): {e}") from e
+    if not len(pairs):
+        raise PretrainError(
+            f"no photo pair under --val-photos {photos['val']} lies in the subsets of "
+            f"photos.pairs ({', '.join(wanted) or 'none'})"
+        )
+    return pairs
+
+
+def photo_metrics(model: torch.nn.Module, pairs: Any, device: torch.device) -> dict[str, float]:
+    """Pose accuracy of ``model`` on photo pairs at the threshold the fine-tunes' rule picks on
+    them (:func:`adapt.evaluation.operating_point.lowest_within_se`, two SE):
+    ``photos_acc@5/10/20`` (%, rotation error), ``photos_acc_mean``, per subset
+    ``photos_<subset>_acc_mean`` and ``photos_threshold``."""
+    from adapt.evaluation.operating_point import (
+        THRESHOLD_GRID,
+        grid_results,
+        lowest_within_se,
+        pair_hits,
+    )
+    from adapt.evaluation.pose import PoseEstimator
+
+    grid = sorted(THRESHOLD_GRID)
+    results = grid_results(model, pairs, device, PoseEstimator(), tuple(grid))
+    hits = np.stack([pair_hits(results[t].pairs) for t in grid])
+    chosen = grid[lowest_within_se(hits)]
+    rows = results[chosen].pairs
+    s = results[chosen].summary()
+    out = {f"photos_acc@{t}": float(s[f"acc@{t}"]) for t in (5, 10, 20)}
+    out["photos_acc_mean"] = float(np.mean([out[f"photos_acc@{t}"] for t in (5, 10, 20)]))
+    for subset in sorted({r["subset"] for r in rows}):
+        mine = [r for r in rows if r["subset"] == subset]
+        out[f"photos_{subset}_acc_mean"] = 100.0 * float(pair_hits(mine).mean())
+    out["photos_threshold"] = float(chosen)
+    return out
 
 
 def run_pretrain(

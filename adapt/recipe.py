@@ -67,6 +67,12 @@ DATA_DEFAULTS: dict[str, Any] = {
     # trains on them, at the threshold the fine-tunes' rule picks for it on the validation
     # pairs. factor 1: off.
     "focus": {"factor": 1, "min_err_deg": 20.0, "subsets": None},
+    # Posed photos of the target domain (a folder of COLMAP text models, `--val-photos`): the
+    # kept checkpoint and the match threshold are chosen on them instead of on rendered
+    # validation objects (none is rendered then). val_photo_pairs: pairs per photo object and
+    # baseline (fewer where an object has fewer), drawn by photos.seed.
+    "val_photos": None,
+    "val_photo_pairs": {"easy": 30, "hard": 30},
 }
 
 
@@ -87,6 +93,11 @@ LEGACY_VALUES: dict[tuple[str, str], Any] = {
     # the shipped bases, as before the key existed (a fine-tune's config holds the sweep
     # section at its defaults; the base a sweep gives enters its run identity by sha256)
     ("sweep", "bases"): {},
+    # validation on rendered objects, as before photo validation existed
+    ("data", "val_photos"): None,
+    ("data", "val_photo_pairs"): DATA_DEFAULTS["val_photo_pairs"],
+    # photo evaluations drew eval.pairs_per_object pairs before the key; no fine-tune reads it
+    ("photos", "pairs_per_object"): 30,
 }
 
 
@@ -133,6 +144,9 @@ DATA_CHECKS = {
     "train_keypoints": Check("int", low=1, optional=True),
     "focus.factor": Check("int", low=1),
     "focus.min_err_deg": Check("float", above=0),
+    "val_photos": Check("str", optional=True),
+    "val_photo_pairs.easy": Check("int", low=0),
+    "val_photo_pairs.hard": Check("int", low=0),
 }
 
 
@@ -207,9 +221,16 @@ EVAL_CHECKS = {
 PHOTO_DEFAULTS: dict[str, Any] = {
     "max_size": 1024,  # longer image side (px) for feature extraction; larger photos shrink
     "seed": 0,  # seed of the pair draw per object and subset
+    # photo pairs per object and subset (fewer where an object has fewer): `adapt eval
+    # --photos` (its --pairs-per-object) and `adapt sweep --photos`
+    "pairs_per_object": 30,
 }
 
-PHOTO_CHECKS = {"max_size": Check("int", low=1, optional=True), "seed": Check("int", low=0)}
+PHOTO_CHECKS = {
+    "max_size": Check("int", low=1, optional=True),
+    "seed": Check("int", low=0),
+    "pairs_per_object": Check("int", low=1),
+}
 
 SWEEP_DEFAULTS: dict[str, Any] = {
     "instances": [0, 10, 20, 30],  # training instances per fine-tune (0 = base, zero-shot)

@@ -747,6 +747,7 @@ def table_markdown(results: dict[str, Any]) -> str:
         "",
         *_accuracy_table(results, cols, "acc_max"),
         "",
+        *photo_table_lines(results),
         *_adaptation_lines(results),
         *_match_lines(results),
         "## What the test set resolves",
@@ -820,6 +821,67 @@ def table_markdown(results: dict[str, Any]) -> str:
     lines += ["", f"Seeds: {seeds}; every number and the full config are in results.json and "
               "results.csv.", ""]  # fmt: skip
     return "\n".join(lines)
+
+
+def photo_view(results: dict[str, Any]) -> dict[str, Any] | None:
+    """``results`` as scored on posed photos (``adapt sweep --photos``): the models that have
+    photo rows, each with its ``pairs``, ``summary`` and ``protocol`` of the photos; None
+    without photo rows."""
+    models = [m for m in results["models"] if m.get("photos")]
+    if not models:
+        return None
+    return {
+        **results,
+        "models": [
+            {**m, "pairs": m["photos"]["pairs"], "summary": m["photos"]["summary"],
+             "protocol": m["photos"]["protocol"]}
+            for m in models
+        ],
+    }  # fmt: skip
+
+
+def photo_table_lines(results: dict[str, Any]) -> list[str]:
+    """The section of ``table.md`` on posed photos: per model rot acc @5/10/20 per subset and
+    the mean gain over its zero-shot row, +- the object-clustered SE (the pair SE beside it)."""
+    view = photo_view(results)
+    if view is None:
+        return []
+    info = results.get("photos") or {}
+    cols = [s for s in ("hard", "easy") if s in _subsets(view)] or _subsets(view)
+    gains = {(g["model"], g["subset"]): g for g in mean_gains(view)}
+    counts = ", ".join(f"{label_subset(s)} {n}" for s, n in (info.get("by_subset") or {}).items())
+    lines = [
+        "## On posed photos",
+        "",
+        f"The same models on {info.get('n', '?')} pairs of real photos ({counts}) of "
+        f"{len(info.get('objects') or [])} objects (`{info.get('path')}`: "
+        f"{', '.join(info.get('objects') or [])}), posed by their COLMAP models; rotation "
+        "accuracy (%) at 5 / 10 / 20 deg. Mean gain: the gain in the mean of the three over "
+        "the same model's zero-shot row on the same photo pairs, points +- object-clustered SE "
+        "(pair SE in brackets; pairs of one object are not independent). The photos choose "
+        "nothing: every threshold and kept step is the one chosen on the validation objects.",
+        "",
+    ]
+    head = (
+        ["Model", "#train inst."]
+        + _subset_heads(cols, "acc")
+        + [f"mean gain {label_subset(s)}" for s in cols]
+    )
+    lines.append("| " + " | ".join(head) + " |")
+    lines.append("|" + "|".join(["---", "---:"] + ["---:"] * (len(head) - 2)) + "|")
+    for m in view["models"]:
+        cells = [_model_name(m), "-" if m["instances"] is None else str(m["instances"])]
+        for s in cols:
+            summ = m["summary"]["subsets"].get(s, {})
+            cells += [_f(summ.get(f"acc@{t}")) for t in THRESHOLDS]
+        for s in cols:
+            g = gains.get((m["key"], s))
+            cells.append(
+                "" if g is None
+                else f"{_f(g['gain'], sign=True)} +- {_f(g['se_objects'])} ({_f(g['se'])})"
+            )  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 def _validation_cell(finetune: dict[str, Any]) -> str:
@@ -1106,6 +1168,10 @@ def write_report(folder: str | Path) -> list[Path]:
     results = load_results(folder)
     for m in results["models"]:
         m["summary"] = json.loads(dump_json(summarise(restore_pairs(m["pairs"]))))
+        if m.get("photos"):
+            m["photos"]["summary"] = json.loads(
+                dump_json(summarise(restore_pairs(m["photos"]["pairs"])))
+            )
     written = []
     for name, text in (
         ("table.md", table_markdown(results)),

@@ -14,6 +14,7 @@ Layout of the sweep folder (``--out``)::
 
     runs/<matcher>-n<N>-<recipe hash>/   fine-tuning checkpoint folders (adapt finetune layout)
     evals/<model>.json                   per-model evaluation, keyed by model and test pairs
+    evals/<model>.photos.json            the same on posed photos (``--photos DIR``)
     results.json                         every per-pair outcome, summary, gain, split and config
     table.md categories.md results.csv gains.png   rebuilt from results.json (adapt report)
     matches_<matcher>_<subset>_<j>.png   the same test pairs before / after fine-tuning
@@ -583,6 +584,34 @@ def _evaluate_cached(
     return cached["pairs"], cached["viz"], cached["estimator"]
 
 
+def _evaluate_photos_cached(
+    model: Any, key: str, pairs: Any, conf: dict[str, Any], out: Path, progress: bool
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Per-pair rows and protocol of one model on the photo test pairs (``--photos``), from
+    ``out/evals/<key>.photos.json`` when that holds the same model, photos and scoring."""
+    from adapt.evaluation.evaluate import evaluate_pairs
+    from adapt.evaluation.photos import photo_protocol
+
+    protocol = photo_protocol(model, conf, pairs).to_json()
+    backend = PoseEstimator(conf["eval"]["pose"]).backend_name
+    ident = {
+        "model": {k: v for k, v in model.identity.items() if k != "weights"},
+        "protocol": protocol,
+        "pairs": [r.pair_id for r in pairs.records],
+    }
+    h = stable_hash(ident, 16)
+    path = out / "evals" / f"{key}.photos.json"
+    cached = json.loads(path.read_text()) if path.is_file() else {}
+    if cached.get("key") == h and cached.get("estimator") == backend:
+        print(f"  reusing photo evaluation {path}")
+        return cached["pairs"], protocol
+    pairs.precompute(progress, desc=f"features (photos, {key})")
+    result = evaluate_pairs(pairs, model.match, PoseEstimator(conf["eval"]["pose"]),
+                            progress=progress, desc=f"photos {key}")  # fmt: skip
+    write_json(path, {"key": h, "estimator": result.estimator, "pairs": result.pairs})
+    return json.loads(path.read_text())["pairs"], protocol
+
+
 def _check_instances(conf: dict[str, Any]) -> list[int]:
     raw = conf["sweep"]["instances"]
     try:
@@ -785,15 +814,34 @@ def prepare_sweep(
 
 
 def run_sweep(
-    meshes: str | Path, conf: dict[str, Any], out: str | Path, progress: bool = True
+    meshes: str | Path,
+    conf: dict[str, Any],
+    out: str | Path,
+    progress: bool = True,
+    photos: str | Path | None = None,
 ) -> dict[str, Any]:
-    """The whole sweep; writes ``out/results.json`` and the report, returns the results."""
+    """The whole sweep; writes ``out/results.json`` and the report, returns the results.
+
+    ``photos``: a folder of posed photos (COLMAP text models, one per object) on which every
+    row is scored too, beside the rendered test objects (``photos.pairs_per_object`` pairs per
+    object and subset); each model's ``photos`` entry holds those rows and the report a second
+    table. The photos choose nothing: thresholds and kept steps come from the validation
+    objects as without them.
+    """
+    from adapt.evaluation.photos import photo_test_pairs
     from adapt.report import write_report
 
     start = time.time()
     meshes, out = Path(meshes), Path(out)
     check_output_dir(out, "--out")
     check_output_dir(conf["data"]["cache_dir"], "data.cache_dir")
+    if photos is not None:
+        from adapt.colmap import ColmapError, find_models
+
+        try:
+            find_models(photos)  # before any fine-tune
+        except ColmapError as e:
+            raise SweepError(f"--photos: {e}") from e
     plan = plan_sweep(meshes, conf)
     conf, instances, matchers, baselines = plan.conf, plan.instances, plan.matchers, plan.baselines
     split, ft_confs = plan.split, plan.ft_confs
@@ -813,6 +861,7 @@ def run_sweep(
     models: list[dict[str, Any]] = []
     viz: dict[str, dict[str, Any]] = {}
     estimator = ""
+    photo_sets: dict[int, Any] = {}  # one set of photo pairs (and their features) per extractor
     for matcher, n in todo:
         key = model_key(matcher, n)
         print(f"[{key}]")
@@ -848,19 +897,31 @@ def run_sweep(
         )
         viz[key] = kept
         kind = "baseline" if n is None else ("zero-shot" if n == 0 else "fine-tuned")
-        models.append(
-            {
-                "key": key,
-                "matcher": matcher,
-                "instances": n,
-                "kind": kind,
-                "model": model.describe(),
-                "protocol": model_protocol(model, conf).to_json(),
-                "finetune": ft_info,
-                "summary": summarise_rows(rows),
-                "pairs": rows,
+        entry = {
+            "key": key,
+            "matcher": matcher,
+            "instances": n,
+            "kind": kind,
+            "model": model.describe(),
+            "protocol": model_protocol(model, conf).to_json(),
+            "finetune": ft_info,
+            "summary": summarise_rows(rows),
+            "pairs": rows,
+        }
+        if photos is not None:
+            pairs = photo_sets.get(id(model.features))
+            if pairs is None:
+                pairs = photo_sets[id(model.features)] = photo_test_pairs(
+                    photos, model.features, conf
+                )
+            photo_rows, photo_proto = _evaluate_photos_cached(model, key, pairs, conf, out,
+                                                              progress)  # fmt: skip
+            entry["photos"] = {
+                "summary": summarise_rows(photo_rows),
+                "protocol": photo_proto,
+                "pairs": photo_rows,
             }
-        )
+        models.append(entry)
     ids = {m["key"]: sorted(row_key(p) for p in m["pairs"]) for m in models}
     if len({json.dumps(v) for v in ids.values()}) > 1:
         raise SweepError("models were evaluated on different test pairs; delete evals/ and rerun")
@@ -885,6 +946,7 @@ def run_sweep(
             "by_subset": _count_subsets(models[0]["pairs"]) if models else {},
         },
         "models": models,
+        **({"photos": {"path": str(photos), **_photo_info(photo_sets)}} if photos else {}),
         "viz": {"pairs": viz_ids, "files": files},
         "run": {
             "seconds": round(time.time() - start, 3),
@@ -899,6 +961,20 @@ def run_sweep(
     print(f"pose estimator: {estimator}; background: {conf['render']['background']['kind']}")
     print(f"report: {', '.join(str(p) for p in written)}")
     return json.loads((out / "results.json").read_text())
+
+
+def _photo_info(photo_sets: dict[int, Any]) -> dict[str, Any]:
+    """What a sweep's photo table was scored on: the photo models and pairs per subset."""
+    pairs = next(iter(photo_sets.values()), None)
+    if pairs is None:
+        return {}
+    from adapt.evaluation.evaluate import subset_name
+
+    counts: dict[str, int] = {}
+    for r in pairs.records:
+        counts[subset_name(r.baseline)] = counts.get(subset_name(r.baseline), 0) + 1
+    return {"objects": pairs.objects, "models_sha256": pairs.model_hashes(), "n": len(pairs),
+            "by_subset": counts}  # fmt: skip
 
 
 def summarise_rows(rows: list[dict[str, Any]]) -> dict[str, Any]:

@@ -5,6 +5,7 @@ and the fix, and the rest of a batch still runs. Every case builds its input in 
 from __future__ import annotations
 
 import errno
+import json
 from pathlib import Path
 
 import cv2
@@ -369,3 +370,28 @@ def test_unexpected_errors_are_one_line_and_debug_shows_the_traceback(monkeypatc
         cli.main(["weights", "--debug"])
     with pytest.raises(KeyError):
         cli.main(["--debug", "weights"])
+
+
+def test_overrides_go_anywhere_on_the_command_line(tmp_path, capsys):
+    """key=value after an option is an override, as before it; a stray word is an error that
+    names it."""
+    from adapt.cli import main
+
+    out = tmp_path / "meshes"
+    assert main(["demo-meshes", "--out", str(out), "--n", "1"]) == 0
+    pairs = tmp_path / "pairs"
+    args = ["render", "--meshes", str(out), "--out", str(pairs), "render.camera.width=96",
+            "--pairs-per-mesh", "1", "render.camera.height=72", "--quiet",
+            "render.min_correspondences=100"]  # fmt: skip
+    assert main(args) == 0
+    info = json.loads((pairs / "dataset.json").read_text())
+    assert json.dumps(info).count('"width": 96') and json.dumps(info).count('"height": 72')
+    capsys.readouterr()
+    for words in (["stray", "a=1"], ["--quiet", "stray"]):
+        assert main(["render", "--meshes", str(out), "--out", str(pairs), *words]) == 2
+        assert "override 'stray' is not of the form key=value" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["render", "--meshes", str(out), "--out", str(pairs), "--quiet", "--nope"])
+    assert e.value.code == 2 and "unrecognized arguments: --nope" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["weights", "a=1"])  # a command without overrides

@@ -200,3 +200,65 @@ def test_eval_photos_validates_a_zero_shot_threshold_on_rendered_objects(rendere
         assert main(base + ["--out", str(tmp_path / "bad")] + flags + keys + extra) == 2
         assert message in capsys.readouterr().err
         assert not (tmp_path / "bad").exists()  # refused before any folder or model
+
+
+def test_photo_pairs_score_as_the_photo_eval_does(rendered):
+    """PhotoPairs items carry the rendered pairs' layout, so evaluate_pairs scores photos: no
+    labels (precision undefined), COLMAP's relative pose, intrinsics of the matched photo."""
+    from adapt.data import FrozenFeatures, collate
+    from adapt.evaluation.evaluate import evaluate_pairs, mnn_fn
+    from adapt.evaluation.photo_pairs import PhotoPairs
+
+    feats = FrozenFeatures({"extractor": {"name": "sift", "max_keypoints": 128}, "cache_dir": None})
+    pairs = PhotoPairs(rendered / "colmap", feats, ["easy", "hard"], {"easy": 2, "hard": 0})
+    assert 0 < len(pairs) <= 2 * len(pairs.objects)
+    assert {r.baseline for r in pairs.records} == {(15.0, 45.0)}
+    item = pairs[0]
+    assert (item["gt_matches0"] == -2).all() and item["keypoints0"].shape[-1] == 2
+    assert np.allclose(item["K0"].numpy(), pairs.records[0].K(0), atol=1e-5)
+    batch = collate([pairs[i] for i in range(len(pairs))])  # pads as rendered pairs do
+    assert batch["keypoints0"].shape[0] == len(pairs)
+    rows = evaluate_pairs(pairs, mnn_fn(None), progress=False).pairs
+    assert all(r["n_gt"] == 0 and r["subset"] == "easy" for r in rows)
+    assert all(np.isfinite(r["rot_err"]) for r in rows)
+    again = PhotoPairs(rendered / "colmap", feats, ["easy"], 2)
+    assert [r.pair_id for r in again.records] == [r.pair_id for r in pairs.records]
+
+
+def test_finetune_validates_on_photos(rendered, tmp_path, capsys):
+    """`adapt finetune --val-photos DIR`: best and the operating point are chosen on posed
+    photos (no rendered validation object), and the card and protocol say so."""
+    meshes = rendered.parent / "meshes"
+    photos = rendered / "colmap"
+    out = tmp_path / "ckpt"
+    tiny = ["data.instances=1", "data.pairs.easy=1", "data.pairs.hard=1",
+            "data.val_photo_pairs.easy=2", "data.val_photo_pairs.hard=0",
+            "render.camera.width=160", "render.camera.height=120",
+            "render.min_correspondences=200", "features.extractor.max_keypoints=96",
+            "train.steps=2", "train.val_every=2", "train.num_workers=0",
+            f"data.cache_dir={tmp_path / 'cache'}"]  # fmt: skip
+    rc = main(["finetune", "--quiet", "--meshes", str(meshes), "--out", str(out),
+               "--val-photos", str(photos), *tiny])  # fmt: skip
+    assert rc == 0, capsys.readouterr().err
+    card = json.loads((out / "card.json").read_text())
+    assert card["validation"]["source"] == "photos"
+    assert card["validation"]["objects"] == sorted(find_models(photos))
+    assert card["instances"]["val"] == [] and card["pairs"]["val"] >= 1
+    assert card["operating_point"]["source"] == "photos"
+    assert card["operating_point"]["val_objects"] == sorted(find_models(photos))
+    assert set(card["protocol"]["test_set"]["photos"]) == set(find_models(photos))
+    validated = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in validated if "val/acc_mean" in m] == [0, 2]  # on the photos
+    assert (
+        validated[0]["val/n_pairs"] == card["pairs"]["val"]
+        and validated[0]["val/precision"] is None
+    )
+    rendered_pairs = sum(len(PairDataset(p.parent)) for p in
+                         (tmp_path / "cache" / "renders").rglob("dataset.json"))  # fmt: skip
+    assert rendered_pairs == card["pairs"]["train"]  # no rendered validation pair
+
+    capsys.readouterr()
+    bad = main(["finetune", "--quiet", "--meshes", str(meshes), "--out", str(tmp_path / "bad"),
+                "--val-photos", str(tmp_path / "nowhere"), *tiny])  # fmt: skip
+    assert bad == 2 and "--val-photos" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

@@ -451,3 +451,34 @@ def test_a_misspelt_export_step_fails_before_training(tmp_path, capsys):
             "--quiet", "--export", str(tmp_path / "base"), "--which", "step 600"]  # fmt: skip
     assert main(argv) != 0
     assert "best, last or step:N" in capsys.readouterr().err and not out.exists()
+
+
+def test_pretrain_tracks_pose_accuracy_on_photos(image_dir, demo_meshes, tmp_path, capsys):
+    """`adapt pretrain --val-photos DIR`: every validation also scores the posed photos (a
+    curve beside the render curves), and train.best_metric=photos_acc_mean keeps the step that
+    does best on them."""
+    torch.set_num_threads(1)
+    photos = tmp_path / "shots"
+    assert main(["render", "--meshes", str(demo_meshes), "--out", str(photos), "--colmap",
+                 "--pairs-per-mesh", "2", "--baseline", "easy", "--quiet",
+                 "render.camera.width=160", "render.camera.height=120",
+                 "render.min_correspondences=200"]) == 0  # fmt: skip
+    out = tmp_path / "run"
+    args = ["pretrain", "--images", str(image_dir), "--matcher", "superglue", "--out", str(out),
+            "--quiet", "--threads", "1", "--val-photos", str(photos / "colmap"),
+            *TINY, f"data.cache_dir={tmp_path / 'cache'}", "train.steps=2",
+            "photos.pairs.easy=2", "photos.pairs.hard=0",
+            "train.best_metric=photos_acc_mean"]  # fmt: skip
+    assert main(args) == 0, capsys.readouterr().err
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    validated = [r for r in rows if "val/photos_acc_mean" in r]
+    assert [r["step"] for r in validated] == [0, 2]
+    assert all("val/f1" in r and "val/photos_easy_acc_mean" in r for r in validated)
+    assert all(r["val/photos_threshold"] in (0.01, 0.02, 0.05, 0.1, 0.2, 0.3) for r in validated)
+    card = json.loads((out / "card.json").read_text())
+    assert card["best"]["metric"] == "photos_acc_mean"
+    assert card["val_photos"]["pairs"] > 0 and card["val_photos"]["models_sha256"]
+    bad = [a if a != str(photos / "colmap") else str(tmp_path / "nowhere") for a in args]
+    bad[bad.index(str(out))] = str(tmp_path / "bad")
+    assert main(bad) == 2
+    assert "--val-photos" in capsys.readouterr().err and not (tmp_path / "bad").exists()

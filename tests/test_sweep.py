@@ -915,3 +915,42 @@ def test_a_sweep_runs_from_the_given_base(demo_meshes, tmp_path):
     from adapt.weights import sha256_file
 
     assert card["base"]["sha256"] == sha256_file(og / "best.safetensors")
+
+
+def test_sweep_scores_every_row_on_photos_too(swept, tmp_path, capsys):
+    """`adapt sweep --photos DIR`: each row is also scored on posed photos (here the COLMAP
+    models of renders), with a table of its own, ± the object-clustered SE; a rerun reuses the
+    photo evaluations, and a bad --photos fails before any work."""
+    meshes, out, cache = swept
+    photos = tmp_path / "shots"
+    assert main(["render", "--meshes", str(meshes), "--out", str(photos), "--colmap",
+                 "--pairs-per-mesh", "2", "--baseline", "easy", "--quiet",
+                 "render.camera.width=192", "render.camera.height=144",
+                 "render.min_correspondences=300"]) == 0  # fmt: skip
+    folder = tmp_path / "with_photos"
+    shutil.copytree(out, folder)
+    args = sweep_args(meshes, folder, cache) + ["--photos", str(photos / "colmap"),
+                                                "photos.pairs_per_object=2"]  # fmt: skip
+    capsys.readouterr()
+    assert main(args) == 0
+    res = json.loads((folder / "results.json").read_text())
+    before = json.loads((out / "results.json").read_text())
+    assert res["photos"]["objects"] and res["photos"]["n"] > 0
+    for m, old in zip(res["models"], before["models"], strict=True):
+        assert m["pairs"] == old["pairs"]  # the rendered rows are untouched
+        rows = m["photos"]["pairs"]
+        assert len(rows) == res["photos"]["n"] and all(r["n_gt"] == 0 for r in rows)
+        assert m["photos"]["protocol"]["test_set"]["photos"] == res["photos"]["models_sha256"]
+    table = (folder / "table.md").read_text()
+    assert "## On posed photos" in table and "object-clustered SE" in table
+    section = table.split("## On posed photos", 1)[1]
+    head, *rows = _markdown_table(section, "| Model")
+    assert head[-1] == "mean gain Easy" and len(rows) == len(res["models"])
+    tuned = next(r for r in rows if r[1] == "1")
+    assert "+-" in tuned[-1]  # the fine-tune's mean gain over its zero-shot row
+    capsys.readouterr()
+    assert main(args) == 0
+    assert capsys.readouterr().out.count("reusing photo evaluation") == len(res["models"])
+    bad = sweep_args(meshes, tmp_path / "bad", cache) + ["--photos", str(tmp_path / "none")]
+    assert main(bad) == 2 and "--photos" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
