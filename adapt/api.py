@@ -26,32 +26,58 @@ from adapt.finetuning import finetune
 
 __all__ = ["Image", "Matcher", "as_rgb", "evaluate", "finetune", "load"]
 
-#: What :func:`load` accepts as an image: a path, an ``H x W x 3`` uint8 RGB array, or a tensor
-#: (``C x H x W`` float in [0, 1], LightGlue's ``load_image`` layout, with C = 1 or 3, or
-#: ``H x W x 3`` uint8).
+#: What :func:`load`'s matcher accepts as an image: a path; an ``H x W x 3`` (or ``H x W``,
+#: ``H x W x 1``) array or tensor; a ``C x H x W`` tensor or array with C = 1 or 3 (LightGlue's
+#: ``load_image`` and torchvision's ``read_image`` layouts), also with a batch dimension of 1.
+#: Pixels are uint8 in 0..255 or floats in [0, 1].
 Image = str | Path | np.ndarray | Tensor
 
 
 def as_rgb(image: Image) -> np.ndarray:
-    """``image`` as an ``H x W x 3`` uint8 RGB array (see :data:`Image`)."""
+    """``image`` as an ``H x W x 3`` uint8 RGB array (see :data:`Image`).
+
+    Raises:
+        ValueError: a shape whose channel axis cannot be told (``3 x W x 3``), float pixels
+            outside [0, 1] (0..255 floats would be clipped), or another pixel type; the
+            message says what to pass.
+    """
     from synth.dataset import read_image
 
     if isinstance(image, (str, Path)):
         return read_image(Path(image))
-    if isinstance(image, Tensor):
-        t = image.detach().cpu()
-        if t.ndim == 4 and t.shape[0] == 1:
-            t = t[0]
-        if t.ndim == 3 and t.shape[0] in (1, 3) and t.is_floating_point():
-            t = (t.clamp(0, 1) * 255).round().to(torch.uint8).permute(1, 2, 0)
-        image = t.numpy()
-    arr = np.asarray(image)
+    arr = image.detach().cpu().numpy() if isinstance(image, Tensor) else np.asarray(image)
+    if arr.ndim == 4 and arr.shape[0] == 1:
+        arr = arr[0]
     if arr.ndim == 2:
         arr = arr[..., None]
-    if arr.ndim != 3 or arr.shape[2] not in (1, 3):
-        raise ValueError(f"expected an H x W x 3 image or a C x H x W tensor, got {arr.shape}")
-    if arr.dtype != np.uint8:
-        raise ValueError(f"expected uint8 pixels (or a float tensor in [0, 1]), got {arr.dtype}")
+    if arr.ndim != 3:
+        raise ValueError(f"expected an H x W x 3 or C x H x W image, got shape {arr.shape}")
+    first, last = arr.shape[0] in (1, 3), arr.shape[2] in (1, 3)
+    if first and last:
+        raise ValueError(
+            f"image of shape {tuple(arr.shape)}: its channel axis could be the first or the "
+            "last; pass an H x W x 3 array (e.g. from cv2 / PIL, RGB) or a path"
+        )
+    if first:
+        arr = np.moveaxis(arr, 0, -1)
+    elif not last:
+        raise ValueError(
+            f"expected 1 or 3 channels (H x W x 3 or C x H x W), got shape {tuple(arr.shape)}; "
+            "drop an alpha channel first (image[..., :3])"
+        )
+    if np.issubdtype(arr.dtype, np.floating):
+        lo, hi = float(np.nanmin(arr)), float(np.nanmax(arr))
+        if not (0.0 <= lo and hi <= 1.0):
+            raise ValueError(
+                f"float pixels must lie in [0, 1], got {lo:g}..{hi:g}; divide 0..255 floats "
+                "by 255 or pass uint8"
+            )
+        arr = np.round(arr * 255.0).astype(np.uint8)
+    elif arr.dtype != np.uint8:
+        raise ValueError(
+            f"expected uint8 pixels (0..255) or floats in [0, 1], got {arr.dtype}; convert, "
+            "e.g. (image / 257).astype(np.uint8) for 16-bit"
+        )
     return np.ascontiguousarray(np.repeat(arr, 3, axis=2) if arr.shape[2] == 1 else arr)
 
 

@@ -224,7 +224,8 @@ def _cmd_match(args: argparse.Namespace) -> int:
 
     if args.resize < 0:
         raise ConfigError(f"--resize {args.resize}: give a long side in pixels, or 0 for none")
-    check_output_file(args.out, "--out")  # before the match, not after it
+    # before the match, not after it; never one of the photos
+    check_output_file(args.out, "--out", inputs=(args.image0, args.image1))
     images = []
     for flag, path in (("image0", args.image0), ("image1", args.image1)):
         if not Path(path).is_file():

@@ -124,20 +124,68 @@ def image_folder(model: Path) -> Path:
 
 
 def read_images(path: Path, images: Path) -> list[ColmapImage]:
-    """``images.txt``: pose lines ``IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME``, each
-    followed by a line of 2D points (ignored)."""
-    lines = _data_lines(path)
+    """``images.txt``: per image two lines, ``IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME``
+    and its 2D points (``X Y POINT3D_ID`` triples, ignored; an empty line when it has none).
+
+    Raises:
+        ColmapError: naming the file and line where the two-line rule breaks (an image line
+            where a points line belongs: a missing empty line) or a field does not parse.
+    """
+    if not path.is_file():
+        raise ColmapError(f"{path} does not exist: expected a COLMAP text model")
+    lines = [(k + 1, ln) for k, ln in enumerate(path.read_text().splitlines())
+             if not ln.startswith("#")]  # fmt: skip
     out = []
-    for ln in lines[0::2]:  # every second data line is a POINTS2D line
+    i = 0
+    while i < len(lines):
+        number, ln = lines[i]
         if not ln.strip():
-            continue
+            if any(rest.strip() for _, rest in lines[i:]):
+                raise ColmapError(
+                    f"{path}, line {number}: an empty line where an image line belongs "
+                    "(IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME); every image takes two "
+                    "lines, the second its 2D points (empty when it has none)"
+                )
+            break
         parts = ln.split(maxsplit=9)
+        try:
+            if len(parts) < 10:
+                raise ValueError
+            image_id, camera_id = int(parts[0]), int(parts[8])
+            q = [float(x) for x in parts[1:5]]
+            t = [float(x) for x in parts[5:8]]
+        except ValueError:
+            raise ColmapError(
+                f"{path}, line {number}: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, "
+                f"got {ln.strip()[:80]!r}"
+            ) from None
+        if i + 1 < len(lines):
+            points_number, points = lines[i + 1]
+            if not _is_points_line(points):
+                raise ColmapError(
+                    f"{path}, line {points_number}: expected the 2D points of image {image_id} "
+                    f"(X Y POINT3D_ID triples, or an empty line), got {points.strip()[:80]!r}; "
+                    "every image takes two lines: add the empty line of an image without points"
+                )
         T_cam_world = np.eye(4)
-        T_cam_world[:3, :3] = quaternion_to_rotation([float(x) for x in parts[1:5]])
-        T_cam_world[:3, 3] = [float(x) for x in parts[5:8]]
-        out.append(ColmapImage(int(parts[0]), parts[9], int(parts[8]), invert_pose(T_cam_world),
+        T_cam_world[:3, :3] = quaternion_to_rotation(q)
+        T_cam_world[:3, 3] = t
+        out.append(ColmapImage(image_id, parts[9], camera_id, invert_pose(T_cam_world),
                                images / parts[9]))  # fmt: skip
+        i += 2
     return sorted(out, key=lambda im: im.image_id)
+
+
+def _is_points_line(line: str) -> bool:
+    """Whether ``line`` is a POINTS2D line: empty, or numbers in ``X Y POINT3D_ID`` triples."""
+    parts = line.split()
+    if len(parts) % 3:
+        return False
+    try:
+        [float(x) for x in parts]
+    except ValueError:
+        return False
+    return True
 
 
 def read_model(folder: str | Path) -> ColmapModel:

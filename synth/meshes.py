@@ -405,9 +405,14 @@ def _mtl_textures(mtl_path: Path) -> list[Path]:
     refs = []
     for m in re.finditer(r"^[ \t]*map_Kd[ \t]+(.+?)[ \t]*$", text, re.M | re.I):
         rest = m.group(1).replace("\\", "/")
-        whole = mtl_path.parent / rest
-        # Options (-s 1 1 1, -clamp on, ...) precede the file name.
-        refs.append(whole if whole.is_file() else mtl_path.parent / rest.split()[-1])
+        # Options (-s 1 1 1, -clamp on, ...) precede the file name; a path written on another
+        # machine (C:/Users/..., /home/...) falls back to its file name beside the MTL, as
+        # mesh tools do
+        last = rest.split()[-1]
+        candidates = [mtl_path.parent / rest, mtl_path.parent / last]
+        if "/" in last:
+            candidates.append(mtl_path.parent / last.rsplit("/", 1)[-1])
+        refs.append(next((c for c in candidates if c.is_file()), candidates[1]))
     return refs
 
 
@@ -658,9 +663,29 @@ def _material_image(material) -> Image.Image | None:
     return image if isinstance(image, Image.Image) else None
 
 
+def rgb8(image: Image.Image) -> Image.Image:
+    """``image`` of any PIL mode as 8-bit RGB: 16-bit and 32-bit integer greys scaled by their
+    range (PIL's own convert clips them at 255: a white object), float greys from [0, 1] or
+    their range, alpha dropped (the colour under it kept), palette, CMYK and others by PIL."""
+    mode = image.mode
+    if mode.startswith("I") or mode == "F":
+        arr = np.asarray(image, np.float64)
+        if mode.startswith("I;16") or (mode == "I" and arr.max(initial=0) > 255):
+            top = 65535.0 if arr.max(initial=0) <= 65535 else float(arr.max())
+        elif mode == "F" and arr.max(initial=0) <= 1.0:
+            top = 1.0
+        else:
+            top = 255.0 if arr.max(initial=0) <= 255 else float(arr.max())
+        grey = np.clip(arr / top * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        return Image.fromarray(grey, "L").convert("RGB")
+    if mode in ("P", "PA") and "transparency" in image.info or mode in ("PA", "LA", "La"):
+        image = image.convert("RGBA")
+    return image.convert("RGB")
+
+
 def _texture_rgb(image: Image.Image, material) -> Image.Image:
     """The texture as an RGB image, with a glTF ``baseColorFactor`` (a tint) multiplied in."""
-    rgb = image.convert("RGB")
+    rgb = rgb8(image)
     factor = getattr(material, "baseColorFactor", None)
     if factor is not None:
         f = np.asarray(factor, np.float64)[:3]
@@ -702,7 +727,7 @@ def _material_color(material) -> np.ndarray:
 def _open_image(path: Path, fail) -> Image.Image:
     try:
         with Image.open(path) as im:
-            return im.convert("RGB")  # forces the decode, so a corrupt file fails here
+            return rgb8(im)  # forces the decode, so a corrupt file fails here
     except Exception as e:
         raise fail(
             f"cannot read texture image {path.name} ({type(e).__name__}: {e})",

@@ -85,12 +85,44 @@ def check_output_dir(path: str | Path, what: str = "--out", create: bool = False
     return path
 
 
-def check_output_file(path: str | Path, what: str = "--out") -> Path:
-    """Check that the file ``path`` can be written (its folder by :func:`check_output_dir`)."""
+#: Files that make a folder a run or a dataset, whose files no output may replace.
+OWNED_FOLDER_MARKERS = {
+    "checkpoint.json": "checkpoint",
+    "card.json": "checkpoint",
+    "dataset.json": "rendered dataset",
+}
+
+
+def owning_folder(path: str | Path) -> tuple[Path, str] | None:
+    """The checkpoint or dataset folder (and its kind) that ``path`` lies in, if any: the
+    nearest folder above it that holds one of :data:`OWNED_FOLDER_MARKERS`."""
+    for folder in Path(path).expanduser().resolve().parents:
+        for marker, kind in OWNED_FOLDER_MARKERS.items():
+            if (folder / marker).is_file():
+                return folder, kind
+    return None
+
+
+def check_output_file(path: str | Path, what: str = "--out", inputs=()) -> Path:
+    """Check that the file ``path`` can be written (its folder by :func:`check_output_dir`),
+    is none of the command's ``inputs`` and does not lie in a checkpoint or dataset folder
+    (:func:`owning_folder`): an output never replaces an input or another run's file."""
     path = Path(path).expanduser()
     if path.is_dir():
         raise OutputPathError(
             f"{what} {path} is a folder; name a file in it, e.g. {path / 'matches.png'}"
+        )
+    for given in inputs:
+        if Path(given).expanduser().resolve() == path.resolve():
+            raise OutputPathError(
+                f"{what} {path} is also an input of this command ({given}); writing it would "
+                f"replace that input. Choose another {what}"
+            )
+    owner = owning_folder(path)
+    if owner is not None:
+        raise OutputPathError(
+            f"{what} {path} lies in the {owner[1]} folder {owner[0]}, whose files it could "
+            f"replace. Choose a path outside it"
         )
     check_output_dir(path.parent if str(path.parent) else Path("."), what=f"the folder of {what}")
     if path.exists() and not os.access(path, os.W_OK):

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 import adapt
 from adapt.cli import main
@@ -101,3 +102,34 @@ def test_pose_pictures_colour_inliers_and_outliers(tmp_path):
     assert pose_title("x", 2, np.array([True, False]), 3.25) == (
         "x: 2 matches, 1 inliers, rot. err 3.2 deg")  # fmt: skip
     assert pose_title("x", 2, None, np.inf) == "x: 2 matches, pose failed"
+
+
+def test_every_listed_image_form_reads_the_same_pixels():
+    """Paths aside, the forms the README lists give the same H x W x 3 uint8 image; an
+    ambiguous or out-of-range one is refused with what to pass."""
+    from adapt.api import as_rgb
+
+    rng = np.random.default_rng(0)
+    hwc = rng.integers(0, 256, (20, 30, 3), dtype=np.uint8)
+    chw = torch.from_numpy(hwc).permute(2, 0, 1).contiguous()  # torchvision's read_image
+    forms = {
+        "HxWx3 uint8": hwc,
+        "HxWx3 uint8 tensor": torch.from_numpy(hwc),
+        "CxHxW uint8 tensor": chw,
+        "1xCxHxW uint8 tensor": chw[None],
+        "CxHxW float tensor": chw.float() / 255.0,  # LightGlue's load_image
+        "HxWx3 float array": hwc.astype(np.float32) / 255.0,
+    }
+    for name, form in forms.items():
+        assert np.array_equal(as_rgb(form), hwc), name
+    grey = hwc[..., 0]
+    assert np.array_equal(as_rgb(grey), np.repeat(grey[..., None], 3, axis=2))
+    assert np.array_equal(as_rgb(torch.from_numpy(grey)[None]), as_rgb(grey))
+    for bad, message in (
+        (chw.float(), "float pixels must lie in \\[0, 1\\]"),  # 0..255 floats: not clipped
+        (np.zeros((3, 8, 3), np.uint8), "could be the first or the last"),
+        (np.zeros((8, 8, 4), np.uint8), "drop an alpha channel"),
+        (hwc.astype(np.uint16), "expected uint8 pixels"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            as_rgb(bad)

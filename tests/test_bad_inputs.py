@@ -17,7 +17,7 @@ from adapt.checkpoints import MatchingPipeline, resize_long_side, to_original_pi
 from adapt.cli import main
 from adapt.training import checkpoint as ckpt
 from synth import dataset as ds
-from synth.outputs import OutputPathError, check_output_dir
+from synth.outputs import OutputPathError, check_output_dir, check_output_file
 from synth.procedural import write_demo_meshes
 
 #: A render of 1 small pair per object: ~0.2 s per pair on a CPU.
@@ -395,3 +395,28 @@ def test_overrides_go_anywhere_on_the_command_line(tmp_path, capsys):
     assert e.value.code == 2 and "unrecognized arguments: --nope" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["weights", "a=1"])  # a command without overrides
+
+
+def test_an_output_never_replaces_an_input_or_a_run_file(tmp_path, capsys):
+    """`adapt match a b --out b` would overwrite the photo; an export into a checkpoint folder
+    would replace its weights: both are refused before any work, naming why."""
+    img = tmp_path / "a.png"
+    cv2.imwrite(str(img), np.full((64, 64, 3), 90, np.uint8))
+    other = tmp_path / "b.png"
+    cv2.imwrite(str(other), np.full((64, 64, 3), 20, np.uint8))
+    before = other.read_bytes()
+    rc = main(["match", str(img), str(other), "--ckpt", "lightglue", "--out", str(other)])
+    assert rc == 2 and "also an input of this command" in capsys.readouterr().err
+    assert other.read_bytes() == before
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    (ckpt / "card.json").write_text("{}")
+    (ckpt / "last.safetensors").write_bytes(b"weights")
+    rc = main(["export", str(ckpt), "--format", "safetensors", "--out",
+               str(ckpt / "last.safetensors")])  # fmt: skip
+    assert rc == 2 and "lies in the checkpoint folder" in capsys.readouterr().err
+    assert (ckpt / "last.safetensors").read_bytes() == b"weights"
+    with pytest.raises(OutputPathError, match="rendered dataset folder"):
+        (tmp_path / "pairs" / "x").mkdir(parents=True)
+        (tmp_path / "pairs" / "dataset.json").write_text("{}")
+        check_output_file(tmp_path / "pairs" / "x" / "m.png")

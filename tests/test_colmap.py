@@ -262,3 +262,44 @@ def test_finetune_validates_on_photos(rendered, tmp_path, capsys):
                 "--val-photos", str(tmp_path / "nowhere"), *tiny])  # fmt: skip
     assert bad == 2 and "--val-photos" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_images_txt_follows_the_two_line_rule(tmp_path):
+    """Each image takes two lines, the second its 2D points (empty when none): a file without
+    those empty lines is an error naming file and line, not three of four images lost."""
+    (tmp_path / "images").mkdir()
+    (tmp_path / "cameras.txt").write_text("1 PINHOLE 64 48 50 50 31.5 23.5\n")
+    poses = [f"{k} 1 0 0 0 0 0 {k} 1 im{k}.png" for k in range(1, 5)]
+    good = "# comment\n" + "".join(f"{p}\n\n" for p in poses) + "\n\n"
+    (tmp_path / "images.txt").write_text(good)
+    model = read_model(tmp_path)
+    assert [im.name for im in model.images] == ["im1.png", "im2.png", "im3.png", "im4.png"]
+    with_points = "".join(f"{p}\n10.5 3 -1 2 2 7\n" for p in poses)
+    (tmp_path / "images.txt").write_text(with_points)
+    assert len(read_model(tmp_path).images) == 4
+    (tmp_path / "images.txt").write_text("# c\n" + "\n".join(poses) + "\n")
+    with pytest.raises(ColmapError, match=r"images.txt, line 3: expected the 2D points of image 1"):
+        read_model(tmp_path)
+    (tmp_path / "images.txt").write_text(f"{poses[0]}\n\n1 x 0 0 0 0 0 1 1 bad.png\n\n")
+    with pytest.raises(ColmapError, match="line 3: expected IMAGE_ID"):
+        read_model(tmp_path)
+    (tmp_path / "images.txt").write_text(f"{poses[0]}\n\n\n{poses[1]}\n\n")
+    with pytest.raises(ColmapError, match="line 3: an empty line where an image line belongs"):
+        read_model(tmp_path)
+
+
+def test_eval_out_holding_another_evaluation_is_refused(rendered, tmp_path, capsys):
+    """A rerun of the same evaluation replaces its results; another model's is not
+    overwritten."""
+    out = tmp_path / "ev"
+    base = ["eval", "--photos", str(rendered / "colmap"), "--out", str(out), "--quiet",
+            "--baseline", "easy", "--pairs-per-object", "2", f"data.cache_dir={tmp_path / 'c'}",
+            "features.extractor.max_keypoints=128"]  # fmt: skip
+    assert main(base + ["--ckpt", "sift+mnn"]) == 0
+    first = (out / "results.json").read_text()
+    assert main(base + ["--ckpt", "sift+mnn"]) == 0  # the same evaluation again
+    capsys.readouterr()
+    assert main(base + ["--ckpt", "aliked+mnn"]) == 2
+    err = capsys.readouterr().err
+    assert "already holds an evaluation of another model" in err
+    assert json.loads((out / "results.json").read_text())["model"] == json.loads(first)["model"]

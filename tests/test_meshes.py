@@ -538,3 +538,45 @@ def test_real_ycb_and_gso(shared_meshes):
         assert min(image.size) >= 512
         assert len(loaded.mesh.faces) > 1000
         check_normalised(loaded)
+
+
+@pytest.mark.parametrize(
+    "mode, pixels, expected",
+    [
+        ("I;16", np.full((16, 16), 32896, np.uint16), (128, 128, 128)),  # 16-bit grey: scaled
+        ("L", np.full((16, 16), 77, np.uint8), (77, 77, 77)),
+        ("RGBA", np.full((16, 16, 4), (10, 200, 30, 0), np.uint8), (10, 200, 30)),  # alpha
+        ("P", None, (10, 200, 30)),
+        ("CMYK", None, (10, 200, 30)),
+    ],
+)  # fmt: skip
+def test_textures_of_every_mode_become_8_bit_rgb(tmp_path, mode, pixels, expected):
+    """A 16-bit PNG is not a white object, and other modes keep their colours."""
+    obj = write_gso(tmp_path / "o", texture=False)
+    if pixels is None:
+        img = image((10, 200, 30))
+        img = (
+            img.convert(mode, palette=Image.Palette.ADAPTIVE) if mode == "P" else img.convert(mode)
+        )
+    else:
+        pixels = pixels.copy()
+        img = Image.fromarray(pixels)
+        img.putpixel((15, 15), 0 if pixels.ndim == 2 else (0, 0, 0, 255))  # not one colour
+    img.save(obj.parent / ("texture.png" if mode != "CMYK" else "texture.jpg"))
+    if mode == "CMYK":  # PNG holds no CMYK: a JPEG renamed as GSO's texture.png
+        (obj.parent / "texture.jpg").rename(obj.parent / "texture.png")
+    (rec,) = scan_meshes(tmp_path)
+    got = texture_of(load_mesh(rec)).getpixel((3, 3))
+    assert all(abs(a - b) <= 3 for a, b in zip(got, expected)), (mode, got)
+
+
+def test_an_mtl_path_written_on_another_machine_falls_back_to_the_file_beside_it(tmp_path):
+    folder = tmp_path / "thing"
+    write_obj_mtl(folder)  # tex.png beside the OBJ
+    (folder / "model.mtl").write_text(
+        "newmtl material_0\nKd 1 1 1\nmap_Kd C:\\Users\\me\\scans\\tex.png\n"
+    )
+    (rec,) = scan_meshes(tmp_path)
+    assert texture_of(load_mesh(rec)).getpixel((3, 3)) == (200, 30, 40)
+    (folder / "model.mtl").write_text("newmtl material_0\nmap_Kd -s 1 1 1 /home/u/tex.png\n")
+    assert texture_of(load_mesh(scan_meshes(tmp_path)[0])).getpixel((3, 3)) == (200, 30, 40)

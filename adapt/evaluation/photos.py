@@ -30,6 +30,7 @@ from adapt.evaluation.run import (
     RESULTS_FORMAT,
     RESULTS_VERSION,
     EvalError,
+    check_eval_out,
     dump_json,
     eval_schema,
     load_eval_model,
@@ -138,6 +139,8 @@ def run_photo_eval(
     _validate_on_meshes(model, meshes, conf, progress)
     estimator = PoseEstimator(conf["eval"]["pose"])
     pairs = photo_test_pairs(photos, model.features, conf)
+    protocol = photo_protocol(model, conf, pairs)
+    check_eval_out(out, model, protocol.hash())
     found = pairs.found
     rows: list[dict[str, Any]] = []
     drawn: dict[str, int] = {}
@@ -179,7 +182,6 @@ def run_photo_eval(
         )
     # The protocol (adapt.protocol) of photo pairs: which photos and how pairs were drawn
     # instead of how pairs were rendered; runs on the same photos compare, rendered ones do not.
-    protocol = photo_protocol(model, conf, pairs)
     results = {
         "format": RESULTS_FORMAT,
         "version": RESULTS_VERSION,

@@ -648,13 +648,14 @@ def run_eval(
         if not objects:
             raise EvalError("no test object is left once eval.val_ids are taken out")
         validate_threshold(model, meshes, val, conf, progress)
+    protocol = model_protocol(model, conf)
+    check_eval_out(out, model, protocol.hash())
     datasets = render_test_sets(meshes, objects, conf, progress)
     result, _ = evaluate_model(model, datasets, conf, progress)
     if draw > 0:
         from adapt.evaluation.pictures import draw_rendered_pairs
 
         draw_rendered_pairs(model, datasets, conf, out / "matches", draw)
-    protocol = model_protocol(model, conf)
     results = {
         "format": RESULTS_FORMAT,
         "version": RESULTS_VERSION,
@@ -676,6 +677,36 @@ def run_eval(
     }
     write_json(out / "results.json", results)
     return json.loads(dump_json(results))
+
+
+def check_eval_out(out: Path, model: EvalModel, protocol_hash: str) -> None:
+    """``--out`` may hold the evaluation of the same model under the same protocol (a rerun
+    replaces it), never another one: its ``results.json`` is not overwritten.
+
+    Raises:
+        EvalError: ``out/results.json`` is another model's or protocol's evaluation, or
+            unreadable; the message names it and what to do.
+    """
+    path = Path(out) / "results.json"
+    if not path.is_file():
+        return
+    try:
+        old = json.loads(path.read_text())
+        old_model = (old.get("model") or {}).get("identity")
+        old_hash = old.get("protocol_hash")
+    except (OSError, ValueError, AttributeError):
+        raise EvalError(
+            f"--out {out} holds a results.json that cannot be read; choose another --out or "
+            "remove it"
+        ) from None
+    same_model = json.loads(dump_json(old_model)) == json.loads(dump_json(model.identity))
+    if not same_model or old_hash != protocol_hash:
+        what = "another model" if not same_model else "the same model under another protocol"
+        raise EvalError(
+            f"--out {out} already holds an evaluation of {what} "
+            f"({(old.get('model') or {}).get('name', '?')}); choose another --out or remove "
+            f"{path}"
+        )
 
 
 # ----------------------------------------------------------------------------- printing
