@@ -7,6 +7,7 @@ and the instances used. :func:`load_pipeline` rebuilds a ready-to-match pipeline
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,11 @@ def checkpoint_weights(path: str | Path, which: str = "best") -> Path:
 def checkpoint_card(path: str | Path) -> dict[str, Any]:
     """The card of a checkpoint folder (or of the folder holding a weights file)."""
     p = Path(path)
+    if not p.exists():
+        raise WeightsNotFound(
+            f"checkpoint {path} does not exist; pass a checkpoint folder (best.safetensors + "
+            "card.json), a weights file in one, or a matcher name"
+        )
     folder = p if p.is_dir() else p.parent
     card = folder / "card.json"
     if not card.is_file():
@@ -135,6 +141,43 @@ def card_core(name: str, model: BaseMatcher, features: FrozenFeatures, base: dic
         "guidance": features.guidance,
         "base": base,
     }
+
+
+def model_origin(card: Mapping[str, Any] | None, matcher: str, features: Mapping[str, Any],
+                 guidance: str) -> dict[str, str]:  # fmt: skip
+    """What a model is, in words for tables and listings: ``guidance`` (``DINOv2 <model>`` or
+    ``no DINOv2``), ``features`` (the local extractor, e.g. ``ALIKED-n16``) and ``init``
+    (where its weights come from: LightGlue's bundled ones, a pretraining warm-started from
+    LightGlue or from scratch, or a fine-tune of a named base)."""
+    ex = features.get("extractor") or {}
+    local = str(ex.get("model") or ex.get("name") or "?")
+    local = local.upper() if local.lower() in ("sift", "disk") else local
+    local = local.replace("aliked", "ALIKED").replace("superpoint", "SuperPoint")
+    words = "no DINOv2" if guidance in (None, "none") else f"DINOv2 {guidance}"
+    card = card or {}
+    if card.get("kind") == "finetune":
+        base = card.get("base") or {}
+        start = Path(str(base.get("path") or "")).parent.name or base.get("kind") or "?"
+        init = f"fine-tuned from {start if base.get('kind') == 'checkpoint' else 'LightGlue'}"
+    elif card.get("kind") == "pretrain" or card.get("stages"):
+        source = ((card.get("recipe") or {}).get("init") or {}).get("source")
+        stages = card.get("stages") or card.get("history") or []
+        steps = " + ".join(f"{s.get('preset') or s.get('source')} {s.get('steps')}"
+                           for s in stages if s.get("steps"))  # fmt: skip
+        start = "LightGlue-ALIKED" if source == "lightglue" else "scratch"
+        init = f"pretrained from {start}" + (f" ({steps} steps)" if steps else "")
+    elif matcher == "lightglue":
+        init = "LightGlue's bundled weights"
+    else:
+        init = "untrained" if matcher in ("omniglue", "superglue") else "no training"
+    return {"guidance": words, "features": local, "init": init}
+
+
+def model_title(matcher_label: str, origin: Mapping[str, str] | None) -> str:
+    """``OmniGlue (no DINOv2, ALIKED-n16, pretrained from LightGlue-ALIKED)``."""
+    if not origin:
+        return matcher_label
+    return f"{matcher_label} ({origin['guidance']}, {origin['features']}, {origin['init']})"
 
 
 @dataclass

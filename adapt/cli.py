@@ -40,8 +40,10 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 
 # ----------------------------------------------------------------------------- render
 def _cmd_render(args: argparse.Namespace) -> int:
+    import shutil
+
     from adapt.recipe import build_config
-    from synth.pipeline import parse_shard, run_render
+    from synth.pipeline import RenderJobError, parse_shard, run_render
     from synth.preview import contact_sheet
 
     flags: dict = {}
@@ -59,6 +61,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     conf["render"] = deep_update(conf["render"], flags)
     shard = parse_shard(args.shard)
 
+    fresh = not Path(args.out).exists()
     summary = run_render(
         args.meshes,
         args.out,
@@ -69,6 +72,14 @@ def _cmd_render(args: argparse.Namespace) -> int:
         progress=not args.quiet,
     )
     print(summary.format())
+    if summary.rendered + summary.reused == 0:
+        if fresh and Path(args.out).is_dir() and not any(Path(args.out).rglob("*.json*")):
+            shutil.rmtree(args.out)  # a render that made nothing leaves no folder behind
+        if summary.skipped_objects and not summary.failed_pairs:
+            raise RenderJobError(
+                f"none of the {len(summary.skipped_objects)} objects under --meshes "
+                f"{args.meshes} could be loaded (listed above); fix or re-export them"
+            )
     if args.preview:
         from synth import dataset as ds
 
@@ -111,7 +122,7 @@ def _cmd_demo_meshes(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------------------- finetune
 def _cmd_finetune(args: argparse.Namespace) -> int:
-    from adapt.finetuning import run_finetune
+    from adapt.finetuning import resume_config, run_finetune
     from adapt.recipe import build_config
 
     conf = build_config(args.recipe, args.overrides, matcher=args.matcher)
@@ -122,6 +133,15 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
     out = args.out or f"checkpoints/{conf['matcher']['name']}-{Path(args.meshes).name}-" + (
         f"{conf['data']['instances']}"
     )
+    stored = resume_config(out, args.overrides) if args.resume else None
+    if stored is not None:
+        # --resume continues the run as it was configured: its card's recipe, with only the
+        # options and overrides given now on top (a change of its data or model is refused)
+        conf = stored
+        if args.instances is not None:
+            conf["data"]["instances"] = args.instances
+        if args.val_photos is not None:
+            conf["data"]["val_photos"] = args.val_photos
     summary = run_finetune(
         args.meshes, conf, out, base=args.base, resume=args.resume, progress=not args.quiet
     )
@@ -771,6 +791,7 @@ def _input_errors() -> tuple[type[BaseException], ...]:
     from adapt.megadepth import MegaDepthError
     from adapt.pretrain import PretrainError
     from adapt.sweep import SweepError
+    from adapt.training.lock import RunLocked
     from adapt.weights import WeightsNotFound
     from synth.dataset import DatasetError
     from synth.meshes import MeshError
@@ -791,6 +812,7 @@ def _input_errors() -> tuple[type[BaseException], ...]:
         EvalError,
         ExportError,
         SweepError,
+        RunLocked,
         CheckpointMismatch,
         CompareError,
         FileNotFoundError,
@@ -803,8 +825,9 @@ def _run_errors() -> tuple[type[BaseException], ...]:
     from adapt.training import TrainingError
     from adapt.training.checkpoint import CheckpointError, WeightsError
     from synth.outputs import WriteFailed
+    from synth.render import RendererUnavailable
 
-    return (TrainingError, CheckpointError, WeightsError, WriteFailed)
+    return (TrainingError, CheckpointError, WeightsError, WriteFailed, RendererUnavailable)
 
 
 if __name__ == "__main__":

@@ -97,6 +97,7 @@ def train_confidence(
     from adapt.data import collate
     from adapt.finetuning import FinetuneJob
     from adapt.training.checkpoint import load_weights, save_weights, write_card
+    from adapt.training.lock import run_lock
     from adapt.weights import sha256_file
     from synth.config import merge
     from synth.outputs import check_output_dir
@@ -156,11 +157,13 @@ def train_confidence(
         "seconds": round(time.time() - start, 1),
     }
     model.eval()
-    out.mkdir(parents=True, exist_ok=True)
-    save_weights(out / "best.safetensors", model.state_dict())
-    new_card = copy.deepcopy(card)
-    new_card["confidence_heads"] = entry
-    write_card(out, new_card)
+    with run_lock(out):
+        if (out / "card.json").exists():  # another run finished into it meanwhile
+            raise ConfidenceError(f"{out} already holds a checkpoint; choose another --out")
+        save_weights(out / "best.safetensors", model.state_dict())
+        new_card = copy.deepcopy(card)
+        new_card["confidence_heads"] = entry
+        write_card(out, new_card)
     return entry
 
 

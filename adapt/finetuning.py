@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import logging
@@ -44,15 +45,19 @@ from adapt.evaluation.pose import PoseEstimator
 from adapt.models import MATCHERS, get_matcher
 from adapt.protocol import Protocol, make_protocol, scored_pairs_spec
 from adapt.recipe import (
+    RUN_IRRELEVANT,
     VAL_SEED_OFFSET,
     VAL_THRESHOLD,
     config_with,
+    drop_legacy_values,
     recipe_checks,
     recipe_schema,
     threshold_pairs,
 )
 from adapt.training import Trainer, load_weights, lr_groups, read_card, select_trainable
 from adapt.training.checkpoint import atomic_write_text, write_card
+from adapt.training.engine import SELECTION_KEYS
+from adapt.training.lock import run_lock
 from synth.config import ConfigError, check_values, merge
 from synth.gt import KeypointLabeler
 from synth.meshes import MeshError, MeshRecord, load_mesh, scan_meshes
@@ -256,6 +261,77 @@ def photo_validation_pairs(conf: Mapping[str, Any], features: FrozenFeatures) ->
     return pairs
 
 
+#: What a resumed run may change (and records): how long it trains and how it validates,
+#: logs, loads and where it caches, and the rule that picks ``best`` among kept weights; every
+#: other key (objects, pairs, renders, features, matcher, the optimisation) is the run's.
+RESUMABLE_CHANGES = (
+    *RUN_IRRELEVANT,
+    ("train", "steps"),
+    ("train", "val_every"),
+    ("train", "checkpoint_every"),
+    *(("train", k) for k in SELECTION_KEYS),
+)
+
+
+def _flat(conf: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in conf.items():
+        if isinstance(v, Mapping) and v:
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def resume_changes(stored: Mapping[str, Any], conf: Mapping[str, Any]) -> dict[str, list[Any]]:
+    """The dotted keys whose values differ between a run's stored recipe and ``conf``, as
+    ``{key: [stored, new]}`` (legacy values count as absent, :func:`drop_legacy_values`)."""
+    a = _flat(drop_legacy_values(json.loads(json.dumps(dict(stored), default=str))))
+    b = _flat(drop_legacy_values(json.loads(json.dumps(dict(conf), default=str))))
+    return {k: [a.get(k), b.get(k)] for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
+
+
+def check_resume(card: Mapping[str, Any], conf: Mapping[str, Any], out: Path) -> dict[str, list]:
+    """The changes a ``--resume`` of the run whose card is ``card`` makes (only those of
+    :data:`RESUMABLE_CHANGES`, returned to be recorded).
+
+    Raises:
+        FinetuneError: another key differs; the message names each with both values.
+    """
+    allowed = {".".join(k) for k in RESUMABLE_CHANGES}
+    changes = resume_changes(card.get("recipe") or {}, conf)
+    if (conf.get("data") or {}).get("train_ids") is not None:
+        # explicit training objects: the exclusion list only guards them (a sweep's lists
+        # the tuning objects, which depend on its largest instance count)
+        allowed.add("data.exclude_ids")
+    refused = {k: v for k, v in changes.items() if not any(k == a or k.startswith(a + ".")
+                                                            for a in allowed)}  # fmt: skip
+    if refused:
+        listed = "; ".join(f"{k}: {v[0]!r} -> {v[1]!r}" for k, v in list(refused.items())[:8])
+        more = f" (and {len(refused) - 8} more)" if len(refused) > 8 else ""
+        raise FinetuneError(
+            f"--resume continues the run in {out} as it was configured, but these settings "
+            f"differ from its card: {listed}{more}. Drop them (the run's own values are used "
+            "when no override is given) or start a new --out"
+        )
+    return {k: v for k, v in changes.items() if k not in refused}
+
+
+def resume_config(out: str | Path, overrides: Sequence[str] = ()) -> dict[str, Any] | None:
+    """The configuration of ``adapt finetune --resume`` into ``out``: the run's stored recipe
+    (from its card) with ``overrides`` (``key=value``) on top, so a resume needs no repeated
+    overrides; None when ``out`` holds no card yet."""
+    from synth.config import deep_update, parse_overrides
+
+    path = Path(out) / "card.json"
+    if not path.is_file():
+        return None
+    card = read_card(out)
+    if "recipe" not in card:
+        raise FinetuneError(f"{path} holds no recipe to resume from; start a new --out")
+    return deep_update(copy.deepcopy(card["recipe"]), parse_overrides(list(overrides)))
+
+
 # ----------------------------------------------------------------------------- main entry
 class FinetuneJob:
     """One fine-tuning run, in three stages so that bad input fails before any long work.
@@ -304,6 +380,14 @@ class FinetuneJob:
             raise FinetuneError(
                 f"{self.out} already holds a run; pass --resume or choose another --out"
             )
+        #: the changes this resume makes to the run's settings (recorded in the card)
+        self.resumes: list[dict[str, Any]] = []
+        if resume and (self.out / "card.json").is_file():
+            old = read_card(self.out)
+            changed = check_resume(old, conf, self.out)
+            self.resumes = list(old.get("resumes") or [])
+            if changed:
+                self.resumes.append({"changed": changed})
 
         loadable, self.skipped = check_loadable(records)
         if not loadable:
@@ -313,6 +397,17 @@ class FinetuneJob:
         for msg in self.skipped.values():
             log.warning("skipping: %s", msg)
         self.train_objs, self.val_objs = select_instances(loadable, data)
+        if resume and (self.out / "card.json").is_file():
+            split = read_card(self.out).get("instances") or {}
+            now = {"train": [r.mesh_id for r in self.train_objs],
+                   "val": [r.mesh_id for r in self.val_objs]}  # fmt: skip
+            if split and split != now:
+                raise FinetuneError(
+                    f"--resume: --meshes {self.meshes} gives other training / validation "
+                    f"objects than the run in {self.out} was trained on ({now['train'][:3]}... "
+                    f"against {split.get('train', [])[:3]}...); pass the mesh folder it was "
+                    "trained on"
+                )
         #: data.val_photos: the photo models that validate (checked before any work)
         self.val_photos: dict[str, str] | None = None
         if data["val_photos"]:
@@ -462,6 +557,7 @@ class FinetuneJob:
             "pairs": {"train": len(self.train_pairs or []), "val": len(self.val_pairs or [])},
             "validation": self.validation_source(),
             **({"focus": self.focus} if self.focus else {}),
+            **({"resumes": self.resumes} if self.resumes else {}),
             "skipped_meshes": self.skipped,
             "protocol": self.validation_protocol().to_json(),
         }
@@ -581,8 +677,9 @@ def run_finetune(
     """The whole fine-tuning job; returns the trainer's summary plus the output folder."""
     start = time.time()
     job = FinetuneJob(meshes, conf, out, base=base, resume=resume, progress=progress)
-    job.prepare()
-    summary = job.fit()
+    with run_lock(out):  # one owner per run folder
+        job.prepare()
+        summary = job.fit()
     summary["out"] = str(out)
     summary["seconds"] = time.time() - start
     return summary

@@ -54,6 +54,7 @@ from adapt.models import MATCHERS, get_matcher
 from adapt.models.warm_start import lightglue_state, warm_start_from_lightglue
 from adapt.training import Trainer, load_weights, read_card, save_weights
 from adapt.training.checkpoint import read_pointer
+from adapt.training.lock import run_lock
 from adapt.training.seeding import derive_seed
 from adapt.weights import sha256_file
 from synth.config import (
@@ -65,6 +66,7 @@ from synth.config import (
     parse_overrides,
     prefixed,
 )
+from synth.effects import CameraEffects
 from synth.gt import KeypointLabeler
 from synth.meshes import scan_meshes
 from synth.outputs import check_output_dir
@@ -104,6 +106,8 @@ DATA_DEFAULTS: dict[str, Any] = {
                 "scale_jitter": 0.15,
             },
             "background": {"kind": "images"},  # image_dir: root/backgrounds
+            # camera effects on the views (synth.effects), off unless a prob is set
+            "effects": CameraEffects.default_conf,
             "min_correspondences": 2000,
         },
     },
@@ -622,8 +626,9 @@ def run_pretrain(
     """The whole stage; returns the trainer's summary plus ``out`` and ``seconds``."""
     start = time.time()
     job = PretrainJob(conf, out, base=base, resume=resume, progress=progress)
-    job.prepare()
-    summary = job.fit()
+    with run_lock(out):  # one owner per run folder
+        job.prepare()
+        summary = job.fit()
     summary["out"] = str(out)
     summary["seconds"] = time.time() - start
     return summary

@@ -26,11 +26,13 @@ import csv
 import io
 import json
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from adapt.checkpoints import model_title
 from adapt.evaluation.evaluate import THRESHOLDS, metric_heading
 from adapt.evaluation.metrics import (
     clustered_difference,
@@ -294,12 +296,14 @@ def paired_gain(
 
     Returns:
         ``n`` shared pairs, ``acc_ref`` and ``acc`` (%), ``gain`` (points, ``acc - acc_ref``),
-        its paired standard error ``se`` (points; ``None`` below 2 pairs) and ``relative``
+        its paired standard error ``se`` (points; ``None`` below 2 pairs), the object-clustered
+        ``se_objects`` (``None`` below 2 objects) and ``relative``
         (% of ``acc_ref``; ``None`` when that is 0).
     """
     a, b = success_by_pair(ref_rows, th), success_by_pair(rows, th)
     ids = sorted(set(a) & set(b))
     d = paired_difference([a[i] for i in ids], [b[i] for i in ids])
+    c = clustered_difference([a[i] for i in ids], [b[i] for i in ids], [object_of(i) for i in ids])
     acc0 = 100.0 * float(np.mean([a[i] for i in ids])) if ids else math.nan
     acc = 100.0 * float(np.mean([b[i] for i in ids])) if ids else math.nan
     return {
@@ -308,6 +312,7 @@ def paired_gain(
         "acc": acc,
         "gain": 100.0 * d["mean"],
         "se": 100.0 * d["se"] if math.isfinite(d["se"]) else None,
+        "se_objects": 100.0 * c["se"] if math.isfinite(c["se"]) else None,
         "relative": 100.0 * (acc - acc0) / acc0 if acc0 > 0 else None,
     }
 
@@ -361,10 +366,17 @@ def compute_gains(results: dict[str, Any]) -> list[dict[str, Any]]:
                         "acc": g["acc"],
                         "gain": g["gain"],
                         "se": g["se"],
+                        "se_objects": g["se_objects"],
                         "relative": g["relative"],
                     }
                 )
     return out
+
+
+def cluster_se(g: Mapping[str, Any]) -> float | None:
+    """The SE a gain is judged by: the object-clustered one (pairs of one object are not
+    independent), the pair SE where fewer than two objects leave it undefined."""
+    return g.get("se_objects") if g.get("se_objects") is not None else g.get("se")
 
 
 def mean_success_by_pair(rows: list[dict[str, Any]]) -> dict[str, float]:
@@ -383,8 +395,9 @@ def mean_gains(results: dict[str, Any]) -> list[dict[str, Any]]:
     """Gain of every fine-tuned model over its zero-shot row in the mean of acc@5/10/20 (rotation),
     per subset and ``all``: ``gain`` (points), its paired ``se`` and object-clustered
     ``se_objects`` (:func:`clustered_difference`), ``relative`` (% of the zero-shot mean),
-    ``resolved`` (``|gain| > 2 se``), and ``below_zero_shot``: the thresholds whose cell lies
-    below the zero-shot cell by more than one paired SE (the "do no harm" check)."""
+    ``resolved`` (``|gain| > 2`` object-clustered SE, :func:`cluster_se`), and
+    ``below_zero_shot``: the thresholds whose cell lies below the zero-shot cell by more than
+    one object-clustered SE (the "do no harm" check)."""
     per_threshold = compute_gains(results)
     out = []
     for m in results["models"]:
@@ -402,10 +415,12 @@ def mean_gains(results: dict[str, Any]) -> list[dict[str, Any]]:
             c = clustered_difference(pa, pb, [object_of(i) for i in ids])
             z_mean = 100.0 * float(np.mean(pa))
             se = 100.0 * d["se"] if math.isfinite(d["se"]) else None
+            se_obj = 100.0 * c["se"] if math.isfinite(c["se"]) else None
+            judge = se_obj if se_obj is not None else se
             below = [
                 g["threshold"] for g in per_threshold
-                if g["model"] == m["key"] and g["subset"] == subset and g["se"] is not None
-                and g["gain"] < -g["se"]
+                if g["model"] == m["key"] and g["subset"] == subset
+                and cluster_se(g) is not None and g["gain"] < -cluster_se(g)
             ]  # fmt: skip
             out.append(
                 {
@@ -417,9 +432,9 @@ def mean_gains(results: dict[str, Any]) -> list[dict[str, Any]]:
                     "acc_zero_shot": z_mean,
                     "gain": 100.0 * d["mean"],
                     "se": se,
-                    "se_objects": 100.0 * c["se"] if math.isfinite(c["se"]) else None,
+                    "se_objects": se_obj,
                     "relative": 100.0 * d["mean"] * 100.0 / z_mean if z_mean > 0 else None,
-                    "resolved": se is not None and abs(100.0 * d["mean"]) > RESOLUTION_Z * se,
+                    "resolved": judge is not None and abs(100.0 * d["mean"]) > RESOLUTION_Z * judge,
                     "below_zero_shot": below,
                 }
             )
@@ -508,7 +523,10 @@ def adaptation_contrast(
             da = [sel[1][i] - sel[0][i] for i in ids]
             db = [sel[3][i] - sel[2][i] for i in ids]
             d = paired_difference(db, da)
+            c = clustered_difference(db, da, [object_of(i) for i in ids])
             se = 100.0 * d["se"] if math.isfinite(d["se"]) else None
+            se_obj = 100.0 * c["se"] if math.isfinite(c["se"]) else None
+            judge = se_obj if se_obj is not None else se
             rel5 = {}
             for name, zz, ff in ((a, za, fa), (b, zb, fb)):
                 g = paired_gain(
@@ -523,9 +541,11 @@ def adaptation_contrast(
                     "n": d["n"],
                     "gain": {a: ga["gain"], b: gb["gain"]},
                     "se": {a: ga["se"], b: gb["se"]},
+                    "se_objects": {a: ga["se_objects"], b: gb["se_objects"]},
                     "difference": 100.0 * d["mean"],
                     "difference_se": se,
-                    "resolved": se is not None and abs(100.0 * d["mean"]) > RESOLUTION_Z * se,
+                    "difference_se_objects": se_obj,
+                    "resolved": judge is not None and abs(100.0 * d["mean"]) > RESOLUTION_Z * judge,
                     "relative_at_5": rel5,
                     "paper_relative_at_5": {
                         name: _paper_relative(name, n, subset, THRESHOLDS[0]) for name in (a, b)
@@ -548,7 +568,8 @@ def adaptation_verdict(contrast: list[dict[str, Any]], a: str = "omniglue",
     for c in contrast:
         if c["instances"] != n or c["subset"] == "all":
             continue
-        diff, se = c["difference"], c["difference_se"]
+        diff = c["difference"]
+        se = c.get("difference_se_objects") or c["difference_se"]
         sub = label_subset(c["subset"])
         gains = f"{label(a)} {c['gain'][a]:+.1f}, {label(b)} {c['gain'][b]:+.1f} points"
         if c["resolved"]:
@@ -620,10 +641,18 @@ def _pct(v: Any) -> str:
     return "-" if v is None else f"{_f(v, 0, sign=True)}%"
 
 
-def _model_name(m: dict[str, Any]) -> str:
+def _model_name(m: dict[str, Any], results: dict[str, Any] | None = None) -> str:
+    """A row's name that says what the model is: guidance, local features and where its
+    weights come from (``model.origin``; a fine-tune is named by the base it starts from, the
+    ``#train`` column says it was fine-tuned). Results written before the origin was recorded
+    keep the bare matcher name."""
     if m["kind"] == "baseline":
-        return f"{label(m['matcher'])} (ours, reference)"
-    return f"{label(m['matcher'])} (ours)"
+        return f"{label(m['matcher'])} (reference)"
+    origin = (m.get("model") or {}).get("origin")
+    if origin and m["kind"] == "fine-tuned" and results is not None:
+        zero = _zero_shot(results, m["matcher"])
+        origin = ((zero or {}).get("model") or {}).get("origin") or origin
+    return model_title(label(m["matcher"]), origin)
 
 
 #: How view 1 was drawn (``render.camera.view1``; absent in sweeps made before the key).
@@ -708,7 +737,9 @@ def table_markdown(results: dict[str, Any]) -> str:
         f"`{results['estimator']}`. Every model is evaluated on the same pairs.",
         "",
         "Fine-tuned cells: accuracy, then (gain over the same model's zero-shot row in points "
-        "+- paired standard error; relative gain). The paper's rows are its own numbers on its "
+        "+- object-clustered standard error, the pair-level SE named beside it; relative "
+        "gain). The clustered SE treats each test object as one draw: pairs of one object are "
+        "not independent. The paper's rows are its own numbers on its "
         "own data, not comparable cell by cell (see the protocol differences below).",
         "",
     ]
@@ -716,7 +747,7 @@ def table_markdown(results: dict[str, Any]) -> str:
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "|".join(["---", "---:"] + ["---:"] * (len(head) - 2)) + "|")
     for m in results["models"]:
-        cells = [_model_name(m), "-" if m["instances"] is None else str(m["instances"])]
+        cells = [_model_name(m, results), "-" if m["instances"] is None else str(m["instances"])]
         for s in cols:
             summ = m["summary"]["subsets"].get(s, {})
             for t in THRESHOLDS:
@@ -724,8 +755,8 @@ def table_markdown(results: dict[str, Any]) -> str:
                 g = _gain_of(gains, m["key"], s, t)
                 if g is not None:
                     rel = "n/a" if g["relative"] is None else f"{g['relative']:+.0f}%"
-                    se = _f(g["se"])
-                    cell += f" ({_f(g['gain'], sign=True)} +- {se}; {rel})"
+                    cell += (f" ({_f(g['gain'], sign=True)} +- {_f(g['se_objects'])}, pair "
+                             f"{_f(g['se'])}; {rel})")  # fmt: skip
                 cells.append(cell)
         lines.append("| " + " | ".join(cells) + " |")
     for matcher, rows in PAPER_FINETUNE.items():
@@ -870,7 +901,7 @@ def photo_table_lines(results: dict[str, Any]) -> list[str]:
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "|".join(["---", "---:"] + ["---:"] * (len(head) - 2)) + "|")
     for m in view["models"]:
-        cells = [_model_name(m), "-" if m["instances"] is None else str(m["instances"])]
+        cells = [_model_name(m, view), "-" if m["instances"] is None else str(m["instances"])]
         for s in cols:
             summ = m["summary"]["subsets"].get(s, {})
             cells += [_f(summ.get(f"acc@{t}")) for t in THRESHOLDS]
@@ -908,9 +939,9 @@ def _adaptation_lines(results: dict[str, Any]) -> list[str]:
         "## Mean gains and harm",
         "",
         "Gain in the mean of rot acc@5/10/20 over the same model's zero-shot row (points +- "
-        "paired SE; object-clustered SE in brackets; relative to the zero-shot mean). "
-        "'below zero-shot' lists the thresholds whose cell is lower than zero-shot by more than "
-        "one paired SE.",
+        "object-clustered SE; pair SE in brackets; relative to the zero-shot mean); resolved: "
+        "beyond 2 object-clustered SE. 'below zero-shot' lists the thresholds whose cell is "
+        "lower than zero-shot by more than one object-clustered SE.",
         "",
         "| model | subset | zero-shot mean | gain | relative | resolved (2 SE) | below zero-shot |",
         "|---|---|---:|---|---:|---|---|",
@@ -919,7 +950,7 @@ def _adaptation_lines(results: dict[str, Any]) -> list[str]:
         below = ", ".join(f"@{t}" for t in g["below_zero_shot"]) or "none"
         lines.append(
             f"| {g['model']} | {label_subset(g['subset'])} | {_f(g['acc_zero_shot'])} | "
-            f"{_f(g['gain'], sign=True)} +- {_f(g['se'])} ({_f(g['se_objects'])}) | "
+            f"{_f(g['gain'], sign=True)} +- {_f(g['se_objects'])} ({_f(g['se'])}) | "
             f"{_pct(g['relative'])} | {'yes' if g['resolved'] else 'no'} | {below} |"
         )
     contrast = adaptation_contrast(results, mean=mg)
@@ -929,8 +960,8 @@ def _adaptation_lines(results: dict[str, Any]) -> list[str]:
     lines += ["", "## Does OmniGlue adapt more readily than SuperGlue?", ""]
     if contrast:
         lines += [
-            "Difference of the two mean gains (OmniGlue - SuperGlue, points +- paired SE over "
-            "the same test pairs), and the relative gains at 5 deg beside the paper's:",
+            "Difference of the two mean gains (OmniGlue - SuperGlue, points +- object-clustered "
+            "SE over the same test pairs), and the relative gains at 5 deg beside the paper's:",
             "",
             "| #train | subset | OmniGlue gain | SuperGlue gain | difference | rel. @5 OG / SG "
             "| paper rel. @5 OG / SG |",
@@ -940,9 +971,9 @@ def _adaptation_lines(results: dict[str, Any]) -> list[str]:
             og, sg = "omniglue", "superglue"
             lines.append(
                 f"| {c['instances']} | {label_subset(c['subset'])} | "
-                f"{_f(c['gain'][og], sign=True)} +- {_f(c['se'][og])} | "
-                f"{_f(c['gain'][sg], sign=True)} +- {_f(c['se'][sg])} | "
-                f"{_f(c['difference'], sign=True)} +- {_f(c['difference_se'])} | "
+                f"{_f(c['gain'][og], sign=True)} +- {_f(c['se_objects'][og])} | "
+                f"{_f(c['gain'][sg], sign=True)} +- {_f(c['se_objects'][sg])} | "
+                f"{_f(c['difference'], sign=True)} +- {_f(c['difference_se_objects'])} | "
                 f"{_pct(c['relative_at_5'][og])} / {_pct(c['relative_at_5'][sg])} | "
                 f"{_pct(c['paper_relative_at_5'][og])} / {_pct(c['paper_relative_at_5'][sg])} |"
             )
@@ -996,7 +1027,7 @@ def _accuracy_table(results: dict[str, Any], subsets: list[str], metric: str) ->
     lines = ["| " + " | ".join(head) + " |"]
     lines.append("|" + "|".join(["---", "---:"] + ["---:"] * (len(head) - 2)) + "|")
     for m in results["models"]:
-        cells = [_model_name(m), "-" if m["instances"] is None else str(m["instances"])]
+        cells = [_model_name(m, results), "-" if m["instances"] is None else str(m["instances"])]
         for s in subsets:
             summ = m["summary"]["subsets"].get(s, {})
             cells += [_f(summ.get(f"{metric}@{t}")) for t in THRESHOLDS]
@@ -1025,7 +1056,11 @@ def categories_markdown(results: dict[str, Any]) -> str:
     lines.append("|" + "|".join(["---", "---", "---:"] + ["---:"] * (len(head) - 3)) + "|")
     for c in cats:
         for m in results["models"]:
-            cells = [c, _model_name(m), "-" if m["instances"] is None else str(m["instances"])]
+            cells = [
+                c,
+                _model_name(m, results),
+                "-" if m["instances"] is None else str(m["instances"]),
+            ]
             for s in subsets:
                 summ = m["summary"]["categories"].get(s, {}).get(c)
                 if summ is None:

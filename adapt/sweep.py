@@ -26,14 +26,10 @@ interrupted sweep resumes where it stopped.
 
 from __future__ import annotations
 
-import contextlib
 import datetime
-import fcntl
 import json
 import logging
-import os
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -70,6 +66,7 @@ from adapt.recipe import (
     retarget,
 )
 from adapt.training.engine import SELECTION_KEYS
+from adapt.training.lock import run_lock
 from adapt.training.metrics_log import validation_history
 from synth.config import merge
 from synth.gt import KeypointLabeler
@@ -445,7 +442,8 @@ def ensure_finetune(
     ``base``: the checkpoint folder it starts from where it is not the matcher's shipped base."""
     from adapt.finetuning import FinetuneJob
 
-    with training_lock(folder):  # checked under the lock: another sweep may have finished it
+    with run_lock(folder, "the fine-tune folder"):  # checked under the lock: another sweep
+        # may have finished it
         state = run_state(folder, ft_conf, base)
         if state == "finished":
             print(f"  reusing finished fine-tune {folder}")
@@ -460,41 +458,6 @@ def ensure_finetune(
     if run_state(folder, ft_conf, base) != "finished":
         raise SweepError(f"the fine-tune in {folder} did not finish; rerun the sweep to resume")
     return {"reused": False, "seconds": round(time.time() - start, 3)}
-
-
-@contextlib.contextmanager
-def training_lock(folder: Path) -> Iterator[None]:
-    """Hold ``folder/.training.lock`` while this process trains into ``folder``.
-
-    Two sweeps on one ``--out`` (side by side after ``--prepare``) must never resume the same
-    checkpoint at once; the second one fails at once with what to do instead. The lock is an
-    OS file lock, so a killed process leaves nothing stale behind.
-
-    Raises:
-        SweepError: another process holds the lock.
-    """
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / ".training.lock"
-    with open(path, "a+") as f:
-        try:
-            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as e:
-            f.seek(0)
-            holder = f.read().strip() or "another process"
-            raise SweepError(
-                f"{folder} is being trained by {holder}; run sweeps with disjoint "
-                "sweep.matchers or sweep.instances side by side, or wait for it to finish"
-            ) from e
-        f.seek(0)
-        f.truncate()
-        f.write(f"pid {os.getpid()}")
-        f.flush()
-        try:
-            yield
-        finally:
-            f.seek(0)
-            f.truncate()
-            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
 
 
 # ----------------------------------------------------------------------------- models

@@ -324,6 +324,26 @@ def _light_pose(direction_world: np.ndarray) -> np.ndarray:
     return T
 
 
+class RendererUnavailable(RuntimeError):
+    """The GL platform cannot start (no EGL device, no OSMesa library)."""
+
+
+def gl_start_hint(platform: str, error: BaseException) -> str:
+    """What to do when ``platform`` failed to start with ``error``."""
+    if platform == "egl":
+        return (
+            f"EGL could not start ({type(error).__name__}: {error}): no usable EGL device or "
+            "driver. Render with OSMesa instead (render.platform=osmesa, the default, or "
+            "--platform osmesa; CPU only), or install the GPU's EGL driver (libegl1 and the "
+            "vendor's libEGL)"
+        )
+    return (
+        f"OSMesa could not start ({type(error).__name__}: {error}). Install it (Debian: "
+        "apt-get install libosmesa6, which `make setup` does) or use render.platform=egl on "
+        "a machine with a GPU"
+    )
+
+
 class Renderer:
     """Offscreen renderer reused across many views (one per worker process).
 
@@ -354,7 +374,10 @@ class Renderer:
         self.width, self.height = int(width), int(height)
         self.platform = platform.lower()
         self.cache_size = max(1, int(cache_size))
-        self._offscreen = pyrender.OffscreenRenderer(self.width, self.height)
+        try:
+            self._offscreen = pyrender.OffscreenRenderer(self.width, self.height)
+        except Exception as e:  # EGL / OSMesa raise their own types (RuntimeError, ...)
+            raise RendererUnavailable(gl_start_hint(self.platform, e)) from e
         self._offscreen._renderer._program_cache = _stable_program_cache(pyrender)
         multisampled = self._offscreen._platform.supports_framebuffers()
         self.separate_depth_pass = (

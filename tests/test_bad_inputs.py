@@ -420,3 +420,28 @@ def test_an_output_never_replaces_an_input_or_a_run_file(tmp_path, capsys):
         (tmp_path / "pairs" / "x").mkdir(parents=True)
         (tmp_path / "pairs" / "dataset.json").write_text("{}")
         check_output_file(tmp_path / "pairs" / "x" / "m.png")
+
+
+def test_checkpoint_messages_name_what_the_user_gave(tmp_path, capsys):
+    """A missing checkpoint is named as typed (not its parent folder); a broken card names
+    its file."""
+    missing = tmp_path / "runs" / "ckpt-10"
+    assert main(["export", str(missing), "--format", "safetensors", "--out",
+                 str(tmp_path / "x.safetensors")]) == 2  # fmt: skip
+    assert f"checkpoint {missing} does not exist" in capsys.readouterr().err
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "card.json").write_text("{")
+    assert main(["export", str(broken), "--format", "safetensors", "--out",
+                 str(tmp_path / "y.safetensors")]) == 2  # fmt: skip
+    assert f"{broken / 'card.json'} is not a readable card" in capsys.readouterr().err
+
+
+def test_a_render_whose_every_object_is_skipped_exits_2_and_leaves_nothing(tmp_path, capsys):
+    meshes = tmp_path / "meshes" / "thing"
+    meshes.mkdir(parents=True)
+    (meshes / "model.obj").write_text("garbage\n")
+    out = tmp_path / "pairs"
+    assert main(["render", "--meshes", str(meshes.parent), "--out", str(out), "--quiet"]) == 2
+    assert "none of the 1 objects under --meshes" in capsys.readouterr().err
+    assert not out.exists()

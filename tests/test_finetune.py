@@ -515,3 +515,24 @@ def test_misnamed_parameters_fail_before_any_work(meshes, tmp_path, train, messa
     with pytest.raises(ConfigError, match=message):
         FinetuneJob(meshes, conf, tmp_path / "ckpt", progress=False)
     assert not (tmp_path / "cache").exists()
+
+
+def test_resume_continues_the_run_as_it_was_configured(finished, meshes, tmp_path, capsys):
+    """`--resume` reuses the run's stored settings (no overrides repeated), refuses one that
+    changes its data or model, naming each, and records the changes it allows."""
+    tmp = finished[0]
+    run = tmp_path / "ckpt"
+    shutil.copytree(tmp / "ckpt", run)
+    cache = f"data.cache_dir={tmp / 'cache'}"
+    base = ["finetune", "--quiet", "--resume", "--meshes", str(meshes), "--out", str(run)]
+    assert main([*base, cache]) == 0  # the recipe's defaults would be another run
+    assert "nothing to train: the run already has its 4 steps" in capsys.readouterr().out
+    rc = main([*base, cache, "data.pairs.easy=3", "train.lr=1e-3"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "data.pairs.easy: 1 -> 3" in err and "train.lr: 3e-05 -> 0.001" in err
+    assert main([*base, cache, "--instances", "2"]) == 2
+    assert "data.instances: 1 -> 2" in capsys.readouterr().err
+    assert main([*base, cache, "train.steps=6"]) == 0
+    card = json.loads((run / "card.json").read_text())
+    assert card["steps"] == 6 and card["resumes"] == [{"changed": {"train.steps": [4, 6]}}]
+    assert card["instances"] == json.loads((tmp / "ckpt" / "card.json").read_text())["instances"]

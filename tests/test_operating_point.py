@@ -371,3 +371,24 @@ def test_reused_scores_take_the_steps_scored_from_the_same_weights_file(tmp_path
     assert reused_scores(first, card, split, 16, ["base"], steps, out=first) == {}
     with pytest.raises(SystemExit, match="no such file"):
         reused_scores(first, card, split, 16, ["base"], steps, out=str(out))
+
+
+def test_model_origin_names_guidance_features_and_initialisation():
+    """What a table row or listing says a model is (the offline bases have no DINOv2)."""
+    from adapt.checkpoints import BASE_DIR, checkpoint_card, model_origin, model_title
+
+    card = checkpoint_card(BASE_DIR / "omniglue")
+    origin = model_origin(card, "omniglue", card["features"], card["guidance"])
+    assert origin["guidance"] == "no DINOv2" and origin["features"] == "ALIKED-n16"
+    assert origin["init"].startswith("pretrained from LightGlue-ALIKED (sh100 200 + ")
+    assert model_title("OmniGlue", origin).startswith("OmniGlue (no DINOv2, ALIKED-n16, ")
+    tuned = {
+        "kind": "finetune",
+        "base": {"kind": "checkpoint", "path": "checkpoints/base/omniglue/best.safetensors"},
+    }
+    feats = {"extractor": {"name": "superpoint"}}
+    assert model_origin(tuned, "omniglue", feats, "dinov2_vitb14") == {
+        "guidance": "DINOv2 dinov2_vitb14", "features": "SuperPoint",
+        "init": "fine-tuned from omniglue"}  # fmt: skip
+    bundled = model_origin(None, "lightglue", {"extractor": {"model": "aliked-n16"}}, "none")
+    assert bundled["init"] == "LightGlue's bundled weights"

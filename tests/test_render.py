@@ -392,3 +392,22 @@ def test_egl_depth_needs_the_separate_pass():
     if "NO_EGL" in res.stdout:
         pytest.skip(f"EGL not available: {res.stdout.strip()}")
     assert "MSAA_DEPTH_CAUGHT" in res.stdout
+
+
+def test_a_gl_platform_that_cannot_start_says_what_to_use(monkeypatch):
+    """No EGL device: the error says to render with OSMesa, not a raw GL traceback."""
+    from synth.render import Renderer, RendererUnavailable, gl_start_hint, set_gl_platform
+
+    set_gl_platform("osmesa")  # before pyrender is imported
+    import pyrender
+
+    hint = gl_start_hint("egl", RuntimeError("eglInitialize failed"))
+    assert "render.platform=osmesa" in hint and "eglInitialize failed" in hint
+    assert "libosmesa6" in gl_start_hint("osmesa", ImportError("libOSMesa.so"))
+
+    def no_device(*args, **kwargs):
+        raise RuntimeError("no device")
+
+    monkeypatch.setattr(pyrender, "OffscreenRenderer", no_device)
+    with pytest.raises(RendererUnavailable, match="OSMesa could not start"):
+        Renderer(64, 48, platform="osmesa")

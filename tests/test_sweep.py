@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import re
 import shutil
 from pathlib import Path
@@ -15,7 +14,7 @@ import torch
 
 from adapt.cli import main
 from adapt.evaluation.evaluate import THRESHOLDS
-from adapt.evaluation.metrics import paired_difference
+from adapt.evaluation.metrics import clustered_difference, paired_difference
 from adapt.evaluation.run import build_eval_config, dump_json, restore_pairs, summarise
 from adapt.sweep import SweepError, split_objects
 from synth.config import ConfigError
@@ -73,7 +72,9 @@ def _markdown_table(text: str, header_start: str) -> list[list[str]]:
 
 
 #: A table.md accuracy cell: "ACC" or "ACC (GAIN +- SE; REL%)" (SE "-" below 2 pairs).
-CELL = re.compile(r"^(-?\d+\.\d)(?: \(([+-]\d+\.\d) \+- (\d+\.\d|-); ([+-]\d+%|n/a)\))?$")
+CELL = re.compile(
+    r"^(-?\d+\.\d)(?: \(([+-]\d+\.\d) \+- (\d+\.\d|-), pair (\d+\.\d|-); ([+-]\d+%|n/a)\))?$"
+)
 
 
 def _success(rows: list[dict], th: float, error: str = "rot_err") -> dict[str, float]:
@@ -91,10 +92,12 @@ def test_report_is_well_formed(swept):
         "matches_lightglue_hard_0.png",
     ]
     table = (out / "table.md").read_text()
-    rows = [line for line in table.splitlines() if line.startswith("| LightGlue (ours)")]
+    # every row says what its model is: guidance, local features, where its weights come from
+    name = "LightGlue (no DINOv2, ALIKED-n16, LightGlue's bundled weights)"
+    rows = [line for line in table.splitlines() if line.startswith(f"| {name} |")]
     assert len(rows) == 4  # zero-shot and tuned, in the rotation and the max-error table
-    assert rows[0].startswith("| LightGlue (ours) | 0 |") and rows[1].count("+-") == 6
-    assert "| SIFT+MNN (ours, reference) | - |" in table
+    assert rows[0].startswith(f"| {name} | 0 |") and rows[1].count("+-") == 6
+    assert "| SIFT+MNN (reference) | - |" in table
     assert "**OmniGlue (paper)**" in table and "**SuperGlue (paper)**" in table
     assert "| **OmniGlue (paper)** | 10 | 13.9 (+62%) |" in table  # Table 4 of the paper
     assert "TODO" not in table and "Protocol differences" in table and "points" in table
@@ -102,7 +105,7 @@ def test_report_is_well_formed(swept):
     for aspect in ("data", "features", "guidance", "keypoints", "steps"):
         assert f"| {aspect} |" in table, aspect
     cats = (out / "categories.md").read_text()
-    assert "| Category | Model |" in cats and "LightGlue (ours)" in cats
+    assert "| Category | Model |" in cats and name in cats
 
 
 def test_report_shows_what_each_fine_tune_kept(swept):
@@ -142,7 +145,7 @@ def test_report_cells_are_the_per_pair_outcomes(swept):
             for cell, (subset, th) in zip(cells[2:], [(s, t) for s in ("hard", "easy")
                                                         for t in THRESHOLDS]):  # fmt: skip
                 mine = _success([p for p in m["pairs"] if p["subset"] == subset], th, error)
-                acc, gain, se, rel = CELL.match(cell).groups()
+                acc, gain, se_obj, se, rel = CELL.match(cell).groups()
                 assert float(acc) == pytest.approx(100 * np.mean(list(mine.values())), abs=0.05)
                 if metric == "max(R,t)" or m is not tuned:
                     assert gain is None, cell  # gains are of the rotation accuracy only
@@ -154,6 +157,9 @@ def test_report_cells_are_the_per_pair_outcomes(swept):
                 assert float(gain) == pytest.approx(float(acc) - acc0, abs=0.1)
                 d = paired_difference([ref[k] for k in keys], [mine[k] for k in keys])
                 assert se == f"{100 * d['se']:.1f}"
+                c = clustered_difference([ref[k] for k in keys], [mine[k] for k in keys],
+                                         [k[1].rsplit("/", 1)[0] for k in keys])  # fmt: skip
+                assert se_obj == (f"{100 * c['se']:.1f}" if np.isfinite(c["se"]) else "-")
                 assert rel == ("n/a" if acc0 == 0 else f"{100 * (float(acc) - acc0) / acc0:+.0f}%")
                 checked_gains += 1
     assert checked_gains == 6
@@ -505,19 +511,6 @@ def test_report_shows_the_matches_behind_the_poses(swept):
     assert f"| omniglue-n1 | Easy | 60.0 | 60.0 | 6.0 | +1.0 +- {c['se']:.1f} |" in (
         table_markdown({**results, "models": fake[:2]})
     )
-
-
-def test_one_fine_tune_folder_is_trained_by_one_process_at_a_time(tmp_path):
-    from adapt.sweep import training_lock
-
-    folder = tmp_path / "runs" / "lightglue-n10-abc"
-    with training_lock(folder):
-        assert (folder / ".training.lock").read_text() == f"pid {os.getpid()}"
-        with pytest.raises(SweepError, match="being trained by pid"):
-            with training_lock(folder):
-                pass
-    with training_lock(folder):  # released: a later sweep (or a rerun) takes it again
-        pass
 
 
 def test_runs_from_before_a_recipe_key_keep_their_identity():

@@ -42,6 +42,7 @@ from adapt.evaluation.run import (
     write_json,
 )
 from adapt.protocol import make_protocol
+from adapt.training.lock import run_lock
 from synth.config import merge
 from synth.outputs import check_output_dir
 
@@ -141,65 +142,66 @@ def run_photo_eval(
     pairs = photo_test_pairs(photos, model.features, conf)
     protocol = photo_protocol(model, conf, pairs)
     check_eval_out(out, model, protocol.hash())
-    found = pairs.found
-    rows: list[dict[str, Any]] = []
-    drawn: dict[str, int] = {}
-    for k in tqdm(range(len(pairs)), desc="photo pairs", unit="pair", disable=not progress):
-        rec = pairs.records[k]
-        subset = subset_name(rec.baseline)
-        v0, v1 = pairs.view(k, 0), pairs.view(k, 1)
-        m0 = np.asarray(model.match(collate([pairs[k]]))).astype(np.int64)
-        k0 = v0["feats"]["keypoints"].numpy().astype(np.float64)
-        k1 = v1["feats"]["keypoints"].numpy().astype(np.float64)
-        valid = m0 >= 0
-        p0, p1 = k0[valid], k1[m0[valid]]
-        pose = estimator.estimate(p0, p1, v0["K"], v1["K"])
-        row = {
-            "pair_id": rec.pair_id,
-            "mesh_id": rec.mesh_id,
-            "category": rec.category,
-            "subset": subset,
-            "angle_deg": rec.angle_deg,
-            **pose_outcome(pose, rec.T_1_0_matrix, int(valid.sum())),
-            # no depth, no GT matches: precision/recall undefined (summaries show "-")
-            "n_predicted": 0,
-            "n_correct": 0,
-            "n_gt": 0,
+    with run_lock(out):  # one owner per --out
+        found = pairs.found
+        rows: list[dict[str, Any]] = []
+        drawn: dict[str, int] = {}
+        for k in tqdm(range(len(pairs)), desc="photo pairs", unit="pair", disable=not progress):
+            rec = pairs.records[k]
+            subset = subset_name(rec.baseline)
+            v0, v1 = pairs.view(k, 0), pairs.view(k, 1)
+            m0 = np.asarray(model.match(collate([pairs[k]]))).astype(np.int64)
+            k0 = v0["feats"]["keypoints"].numpy().astype(np.float64)
+            k1 = v1["feats"]["keypoints"].numpy().astype(np.float64)
+            valid = m0 >= 0
+            p0, p1 = k0[valid], k1[m0[valid]]
+            pose = estimator.estimate(p0, p1, v0["K"], v1["K"])
+            row = {
+                "pair_id": rec.pair_id,
+                "mesh_id": rec.mesh_id,
+                "category": rec.category,
+                "subset": subset,
+                "angle_deg": rec.angle_deg,
+                **pose_outcome(pose, rec.T_1_0_matrix, int(valid.sum())),
+                # no depth, no GT matches: precision/recall undefined (summaries show "-")
+                "n_predicted": 0,
+                "n_correct": 0,
+                "n_gt": 0,
+            }
+            rows.append(row)
+            if drawn.get(subset, 0) < draw:
+                drawn[subset] = drawn.get(subset, 0) + 1
+                inliers = None if pose is None else pose.inliers
+                path = out / "matches" / f"{subset}_{drawn[subset]:02d}.png"
+                label = f"{rec.mesh_id} {rec.names[0]}-{rec.names[1]}"
+                draw_pose_matches(v0["image"], v1["image"], p0, p1, inliers, row["rot_err"],
+                                  path, label)  # fmt: skip
+        if not rows:
+            raise EvalError(
+                f"no image pair under --photos {photos} has a relative rotation in "
+                f"{', '.join(subsets)}; photograph the object from more directions or pass "
+                "--baseline with other ranges"
+            )
+        # The protocol (adapt.protocol) of photo pairs: which photos and how pairs were drawn
+        # instead of how pairs were rendered; runs on the same photos compare, rendered ones do not.
+        results = {
+            "format": RESULTS_FORMAT,
+            "version": RESULTS_VERSION,
+            "protocol": protocol.to_json(),
+            "protocol_hash": protocol.hash(),
+            "model": model.describe(),
+            "photos": str(photos),
+            "test_objects": list(found),
+            "held_out": {"how": "COLMAP models under --photos", "excluded": []},
+            "estimator": estimator.backend_name,
+            "background": {"kind": "photos"},
+            "config": conf,
+            "summary": summarise(rows),
+            "pairs": rows,
+            "run": {
+                "seconds": round(time.time() - start, 3),
+                "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(),
+            },
         }
-        rows.append(row)
-        if drawn.get(subset, 0) < draw:
-            drawn[subset] = drawn.get(subset, 0) + 1
-            inliers = None if pose is None else pose.inliers
-            path = out / "matches" / f"{subset}_{drawn[subset]:02d}.png"
-            label = f"{rec.mesh_id} {rec.names[0]}-{rec.names[1]}"
-            draw_pose_matches(v0["image"], v1["image"], p0, p1, inliers, row["rot_err"],
-                              path, label)  # fmt: skip
-    if not rows:
-        raise EvalError(
-            f"no image pair under --photos {photos} has a relative rotation in "
-            f"{', '.join(subsets)}; photograph the object from more directions or pass "
-            "--baseline with other ranges"
-        )
-    # The protocol (adapt.protocol) of photo pairs: which photos and how pairs were drawn
-    # instead of how pairs were rendered; runs on the same photos compare, rendered ones do not.
-    results = {
-        "format": RESULTS_FORMAT,
-        "version": RESULTS_VERSION,
-        "protocol": protocol.to_json(),
-        "protocol_hash": protocol.hash(),
-        "model": model.describe(),
-        "photos": str(photos),
-        "test_objects": list(found),
-        "held_out": {"how": "COLMAP models under --photos", "excluded": []},
-        "estimator": estimator.backend_name,
-        "background": {"kind": "photos"},
-        "config": conf,
-        "summary": summarise(rows),
-        "pairs": rows,
-        "run": {
-            "seconds": round(time.time() - start, 3),
-            "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-        },
-    }
-    write_json(out / "results.json", results)
+        write_json(out / "results.json", results)
     return json.loads(dump_json(results))

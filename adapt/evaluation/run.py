@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from adapt.checkpoints import model_origin
 from adapt.evaluation.evaluate import (
     THRESHOLDS,
     EvalResult,
@@ -46,6 +47,7 @@ from adapt.evaluation.pose import PoseEstimator
 from adapt.protocol import Protocol, make_protocol, scored_pairs_spec
 from adapt.recipe import build_config, eval_checks, eval_schema
 from adapt.training.checkpoint import to_jsonable
+from adapt.training.lock import run_lock
 from synth.config import (
     ConfigError,
     check_values,
@@ -195,6 +197,10 @@ class EvalModel:
             "matcher": self.matcher,
             "identity": self.identity,
             "guidance": self.features.guidance,
+            # what the model is: guidance, local features, where its weights come from
+            "origin": model_origin(
+                self.card, self.matcher, self.features.conf, self.features.guidance
+            ),  # fmt: skip
             "instances": (self.card or {}).get("instances"),
             # the threshold chosen on validation, with the score of every grid value
             "operating_point": self.validated,
@@ -650,32 +656,33 @@ def run_eval(
         validate_threshold(model, meshes, val, conf, progress)
     protocol = model_protocol(model, conf)
     check_eval_out(out, model, protocol.hash())
-    datasets = render_test_sets(meshes, objects, conf, progress)
-    result, _ = evaluate_model(model, datasets, conf, progress)
-    if draw > 0:
-        from adapt.evaluation.pictures import draw_rendered_pairs
+    with run_lock(out):  # one owner per --out
+        datasets = render_test_sets(meshes, objects, conf, progress)
+        result, _ = evaluate_model(model, datasets, conf, progress)
+        if draw > 0:
+            from adapt.evaluation.pictures import draw_rendered_pairs
 
-        draw_rendered_pairs(model, datasets, conf, out / "matches", draw)
-    results = {
-        "format": RESULTS_FORMAT,
-        "version": RESULTS_VERSION,
-        "protocol": protocol.to_json(),
-        "protocol_hash": protocol.hash(),
-        "model": model.describe(),
-        "meshes": str(meshes),
-        "test_objects": [r.mesh_id for r in objects],
-        "held_out": held,
-        "estimator": result.estimator,
-        "background": conf["render"]["background"],
-        "config": conf,
-        "summary": summarise(result.pairs),
-        "pairs": result.pairs,
-        "run": {
-            "seconds": round(time.time() - start, 3),
-            "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-        },
-    }
-    write_json(out / "results.json", results)
+            draw_rendered_pairs(model, datasets, conf, out / "matches", draw)
+        results = {
+            "format": RESULTS_FORMAT,
+            "version": RESULTS_VERSION,
+            "protocol": protocol.to_json(),
+            "protocol_hash": protocol.hash(),
+            "model": model.describe(),
+            "meshes": str(meshes),
+            "test_objects": [r.mesh_id for r in objects],
+            "held_out": held,
+            "estimator": result.estimator,
+            "background": conf["render"]["background"],
+            "config": conf,
+            "summary": summarise(result.pairs),
+            "pairs": result.pairs,
+            "run": {
+                "seconds": round(time.time() - start, 3),
+                "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(),
+            },
+        }
+        write_json(out / "results.json", results)
     return json.loads(dump_json(results))
 
 

@@ -476,6 +476,10 @@ def load_weights(
     return {"missing": missing, "unexpected": unexpected}
 
 
+class CardError(ValueError):
+    """A checkpoint's ``card.json`` is broken (bad input: named with its file)."""
+
+
 def read_card(path: str | Path) -> dict:
     """The ``card.json`` of a training folder (or the card file itself)."""
     p = Path(path)
@@ -483,7 +487,13 @@ def read_card(path: str | Path) -> dict:
         p = p / CARD
     if not p.is_file():
         raise FileNotFoundError(f"no model card at {p} (is it a training output folder?)")
-    return json.loads(p.read_text())
+    try:
+        card = json.loads(p.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CardError(f"{p} is not a readable card ({e}); restore it or retrain") from e
+    if not isinstance(card, dict):
+        raise CardError(f"{p} is not a card (a JSON object expected); restore it or retrain")
+    return card
 
 
 def write_card(out_dir: str | Path, card: Mapping[str, Any]) -> Path:
