@@ -16,7 +16,7 @@ Finished fine-tunes and scorings are reused, so an interrupted run continues whe
 Where the sweep's run folder is gone (a new checkout), ``--original MATCHER:N`` trains that
 fine-tune again from the config in the sweep's ``results.json``, into ``OUT/original``: the same
 recipe, objects, pairs and seed, but not always the same weights, since float rounding differs
-between machines and grows over training (session 21's retrain of v8's OmniGlue 10 validated
+between machines and grows over training (a retrain of v8's OmniGlue 10 validated
 43.2 / 38.5 / 39.6 at steps 200 / 400 / 600, v8's run 44.3 / 39.1 / 46.9), so the variant is
 compared with the retrained original, trained here too. ``--only original`` / ``--only
 variant`` train one of the two and stop, so that both can train side by side on two cores:

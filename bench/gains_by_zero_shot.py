@@ -6,7 +6,7 @@ A fine-tune's mean gain mixes pairs it cannot improve (the zero-shot pose is alr
 error (below 5 deg, 5-20 deg, 20 deg or more / no pose) and gives, per group and fine-tune:
 zero-shot correct matches per pair, their paired change ± SE, the pooled match precision
 (correct over labelled matches, as the report pools it) and acc@5, zero-shot -> fine-tuned.
-How ycb_sweep.md's reading of the Easy matches was measured (session 20):
+How ycb_sweep.md's reading of the Easy matches was measured:
 
     .venv/bin/python bench/gains_by_zero_shot.py docs/results/ycb_sweep_v9 \\
         omniglue-n30 superglue-n30 lightglue-n30 --subset easy

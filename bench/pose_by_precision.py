@@ -3,7 +3,7 @@
 For one sweep model's Easy (or Hard) test pairs: rot acc@5 by quartile of per-pair match
 precision and of per-pair correct matches, and, among the pairs with at least the median count
 of correct matches, acc@5 below and above the median precision. This is how ycb_sweep.md's
-"matches behind the poses" reading was measured (session 19, sweep v9):
+"matches behind the poses" reading was measured (sweep v9):
 
     .venv/bin/python bench/pose_by_precision.py runs/sweep_ycb_v9 omniglue-n0 lightglue-n30
 """

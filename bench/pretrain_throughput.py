@@ -40,7 +40,7 @@ from synthetic_pairs import collate, homography_pair  # noqa: E402
 from adapt.models import get_matcher  # noqa: E402
 from adapt.models.base import SIZE_PRESETS  # noqa: E402
 
-#: A mid size between the two presets (what a CPU session can train for a few thousand steps).
+#: A mid size between the two presets (what a CPU can train for a few thousand steps in hours).
 SIZES = {**SIZE_PRESETS, "mid": {"dim": 192, "n_layers": 6, "heads": 4}}
 
 

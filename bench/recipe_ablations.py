@@ -45,7 +45,7 @@ SETTINGS: dict[str, list[str]] = {
     "steps_1200": ["train.steps=1200"],
     # the OmniGlue / SuperGlue bases (9 layers): the first five layers, the input and position
     # encoders frozen, so that a few instances adapt the late layers and the head only
-    # (session 12, 10 instances: gains less than all layers; finetune_ycb_quick.md)
+    # (10 instances: gains less than all layers; docs/results/finetune_ycb_quick.md)
     "freeze_early": ["train.train_params=[layers.5,layers.6,layers.7,layers.8,head]"],
 }
 

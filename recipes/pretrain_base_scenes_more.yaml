@@ -9,7 +9,7 @@
 # bench/checkpoint_scores.py (docs/results/pretrain_bases.md, "Stage 3 beyond 800 steps"):
 #   adapt pretrain --scenes runs/scenes --matcher omniglue --recipe pretrain_base_scenes_more \
 #       --base checkpoints/base/omniglue --out runs/pretrain/omniglue-base-scenes-more
-# Nothing of YCB/GSO is used; resumable with --resume. Measured in session 24: step 600 is the
+# Nothing of YCB/GSO is used; resumable with --resume. Measured (docs/experiments.md): step 600 is the
 # best zero-shot OmniGlue on the tuning objects, but its fine-tunes gain nothing over those of
 # the shipped base, so the shipped base was kept (pretrain_bases.md).
 extends: pretrain_base_scenes_long

@@ -13,7 +13,7 @@ data:
   seed: 0                    # instance selection
   # Training pairs per object, per baseline (GSO Easy/Hard). 24 + 24 rather than 12 + 12 (same
   # 600 steps, twice the views): +3.5 +- 1.2 points for OmniGlue, +1.3 +- 1.3 for SuperGlue and
-  # LightGlue at 10 instances on the tuning objects (finetune_ycb_quick.md, sessions 3 and 12).
+  # LightGlue at 10 instances on the tuning objects (docs/results/finetune_ycb_quick.md).
   pairs: {easy: 24, hard: 24}
   val_pairs: {easy: 8, hard: 8}    # validation pairs per held-out object, per baseline (64 in all)
   cache_dir: cache           # renders/ and features/ are cached here and reused by reruns
@@ -21,9 +21,9 @@ data:
   # All 512 (the test count), tuning objects: OmniGlue 10 Hard +1.9 / +3.6 +- 0.8 / 1.1 at 10 /
   # 20 deg (two seeds), Easy no change; SuperGlue 10 loses at seed 0, LightGlue 10 loses Hard
   # -2.1 / -0.9 / -2.7 (SE 1.4-1.8); twice the training time. Not adopted
-  # (finetune_ycb_quick.md, sessions 22, 24 and 26).
+  # (docs/results/finetune_ycb_quick.md).
   # Hard-example focus, off: factor 3 on the Easy pairs the base gets wrong (>= 20 deg) gained
-  # no pose cell for OmniGlue 10 on the tuning objects (finetune_ycb_quick.md, session 21).
+  # no pose cell for OmniGlue 10 on the tuning objects (docs/results/finetune_ycb_quick.md).
   focus: {factor: 1, min_err_deg: 20.0, subsets: null}
 
 render:
@@ -62,7 +62,7 @@ train:
   train_params: all          # or a list of parameter-name prefixes, e.g. [net.transformers.8]
   # lr multipliers by parameter-name pattern, e.g. {head: 10}. One lr for all: the Sinkhorn head
   # at 10x gained no pose cell for OmniGlue 10 on the tuning objects, two seeds (Easy @5
-  # -0.7 +- 1.8 pooled; finetune_ycb_quick.md, session 25).
+  # -0.7 +- 1.8 pooled; docs/results/finetune_ycb_quick.md).
   lr_factors: {}
   lr_schedule: {type: exp, decay: 0.999991, start: 0, warmup: 0}
   weight_decay: 0.0
@@ -72,15 +72,15 @@ train:
   # Keep the later checkpoint when its validation acc_mean is within 6 points of the best so far
   # (and beats the base): 64 validation pairs cannot tell such checkpoints apart. 6 = two paired
   # SE of a step-to-step validation difference (3.3 points, measured on the sweep-v7 fine-tunes'
-  # tuning-object scores scaled to 64 pairs). On those tuning objects 6 instead of 2 (the value
-  # from 2026-12-13 to session 16) gained +1.8 +- 0.5 points over six fine-tunes
+  # tuning-object scores scaled to 64 pairs). On those tuning objects 6 instead of 2 (the previous
+  # value) gained +1.8 +- 0.5 points over six fine-tunes
   # (docs/results/checkpoint_selection.md).
   best_tolerance: 6.0
   # Keep the weights of every validated step (about 50 MB each for OmniGlue / SuperGlue), so
   # that a change of the validation rule can choose among them without training again.
   # Their average instead of one of them (OmniGlue 30, LightGlue 10, SuperGlue 10 on the tuning
   # objects): Easy +0.7 +- 0.9, Hard -0.8 +- 0.5 against the kept step; not adopted
-  # (checkpoint_selection.md, session 27).
+  # (docs/results/checkpoint_selection.md).
   keep_validated: true
   log_every: 10
   num_workers: 2
@@ -93,7 +93,7 @@ eval:
   pairs_per_object: 20
   # null: every model is scored at the threshold chosen on its validation objects (the card's
   # operating_point; a zero-shot model gets it by the same rule on the same objects in a sweep,
-  # or with eval.val_ids in `adapt eval`), see adapt/evaluation/operating_point.py. The session-2
+  # or with eval.val_ids in `adapt eval`), see adapt/evaluation/operating_point.py. The first
   # tables were measured at a fixed {lightglue: 0.02} (chosen on tuning objects: LightGlue's
   # own 0.1 lost 12-14 Easy points there); pass it to reproduce them.
   match_threshold: null
@@ -106,7 +106,7 @@ eval:
   val_threshold: grid
   # The operating-point rule: the lowest grid threshold whose mean rot acc@5/10/20 on the
   # validation pairs is within this many paired SE of the best one's. Chosen on the 21 tuning
-  # objects (bench/threshold_rule.py, docs/results/operating_point.md): at 2 a stand-in
+  # objects (docs/results/operating_point.md): at 2 a stand-in
   # validation set of 4 objects x 8 + 8 pairs cost more than 2 points in 2.5 % of the draws,
   # at 1 in 6.8 % (the worst 4.1 against 8.9 points). Sweeps v5 and v6 ran at 1.
   threshold_se: 2

@@ -1,5 +1,5 @@
-"""The operating-point rule (adapt.evaluation.operating_point) and its replay on tuning objects
-(bench/threshold_rule.py)."""
+"""The operating-point rule (adapt.evaluation.operating_point), the grid scorer of
+bench/checkpoint_scores.py and the names of what a model is (adapt.checkpoints.model_origin)."""
 
 import json
 import sys
@@ -18,7 +18,6 @@ from adapt.evaluation.operating_point import (
 )
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from threshold_rule import RULES, model_name, replay_model, split_mix  # noqa: E402
 
 
 def test_hits_count_failures_as_misses():
@@ -79,92 +78,6 @@ def test_the_grid_is_increasing():
     assert list(THRESHOLD_GRID) == sorted(THRESHOLD_GRID)
 
 
-def _payload(n_obj: int, per_subset: int, acc_by_threshold) -> dict:
-    """Every pair of every object scores the same: errors 1 deg (a hit) or 90 (a miss) with
-    the given share of hits at each of the thresholds 0.01, 0.1, 0.3."""
-    rot = {}
-    for th, share in zip((0.01, 0.1, 0.3), acc_by_threshold):
-        k = int(round(share * 2 * per_subset))
-        one = [1.0] * k + [90.0] * (2 * per_subset - k)
-        rot[str(th)] = one * n_obj
-    objects = [f"o{i}" for i in range(n_obj) for _ in range(2 * per_subset)]
-    subsets = [s for _ in range(n_obj) for s in ["easy"] * per_subset + ["hard"] * per_subset]
-    return {"grid": [0.01, 0.1, 0.3], "objects": objects, "subsets": subsets, "rot_err": rot}
-
-
-def test_replay_scores_the_rules_against_the_held_out_best_of_all_scored_thresholds():
-    payload = _payload(6, 4, (0.5, 0.75, 0.25))
-    out = replay_model(payload, {"all": [0.01, 0.1, 0.3], "high": [0.3]}, [(2, 4)], 20, 0)
-    assert out["all_objects"] == pytest.approx([50.0, 75.0, 25.0])
-    cfg = out["2x4"]
-    # identical objects: every rule on the full grid but the smoothed ones finds 0.1 (no
-    # regret); smoothing with the edge neighbours prefers 0.01 here ((50+50+75)/3 > 50)
-    # (as does the fixed reference, which looks at no validation pair); on 16 validation
-    # pairs 0.01 trails 0.1 by 4 pairs, 2.2 paired SE: within 3 SE, not within 2
-    for name in RULES:
-        lowest = "smoothed" in name or "fixed" in name or "3 SE" in name
-        assert cfg[f"all / {name}"]["regret"] == pytest.approx(25.0 if lowest else 0.0)
-        assert cfg[f"all / {name}"]["chosen"] == {"0.01" if lowest else "0.1": 1.0}
-    # ... and a grid without it pays its distance to the best scored threshold
-    assert cfg["high / acc, ties high (to session 9)"]["regret"] == pytest.approx(50.0)
-
-
-def test_replay_reads_a_grid_in_any_order_and_refuses_models_on_other_grids(tmp_path, monkeypatch):
-    import json
-
-    import threshold_rule
-
-    def replay(*grid: str) -> dict:
-        argv = ["threshold_rule.py", "replay", "--out", str(tmp_path), "--configs", "2x4",
-                "--draws", "20", *(a for g in grid for a in ("--grid", g))]  # fmt: skip
-        monkeypatch.setattr(sys, "argv", argv)
-        assert threshold_rule.main() == 0
-        return json.loads((tmp_path / "replay.json").read_text())
-
-    for name, acc in (("omniglue-n0", (0.5, 0.75, 0.25)), ("omniglue-n10", (0.25, 0.5, 0.75))):
-        (tmp_path / f"{name}.json").write_text(json.dumps(_payload(6, 4, acc)))
-    # "fixed at the grid's lowest" and the within-SE rules read the grid from its lowest value
-    assert replay("g=0.3,0.01,0.1") == replay("g=0.01,0.1,0.3")
-    with pytest.raises(SystemExit, match="not scored"):
-        replay("g=0.01,0.2")
-    other = {**_payload(6, 4, (0.5, 0.75, 0.25)), "grid": [0.01, 0.1, 0.2]}
-    (tmp_path / "superglue-n0.json").write_text(json.dumps(other))
-    with pytest.raises(SystemExit, match="superglue-n0.json was scored on the grid"):
-        replay("g=0.01,0.1")
-
-
-def test_model_names_of_bases_and_fine_tune_folders(tmp_path):
-    assert model_name("omniglue") == "omniglue-n0"
-    run = tmp_path / "superglue-n30-b2e9efff"
-    run.mkdir()
-    assert model_name(str(run)) == "superglue-n30"
-    assert model_name(f"{run}@0.5") == "superglue-n30-mix0.5"
-    assert split_mix(f"{run}@0.25") == (str(run), 0.25)
-    assert split_mix("omniglue") == ("omniglue", None)
-
-
-def test_weight_mix_compares_each_model_with_its_base_at_their_own_operating_points():
-    from weight_mix import compare
-
-    def hits(per_threshold):  # G x P hits over 6 objects x (4 easy + 4 hard)
-        return np.array([[v] * 48 for v in per_threshold], float)
-
-    objects = np.array([f"o{i}" for i in range(6) for _ in range(8)])
-    subsets = np.array(([["easy"] * 4 + ["hard"] * 4]) * 6).ravel()
-    base = {"hits": hits([0.5, 0.4, 0.3, 0.2, 0.1, 0.0]), "objects": objects, "subsets": subsets}
-    model = {"hits": hits([0.2, 0.7, 0.3, 0.2, 0.1, 0.0]), "objects": objects, "subsets": subsets}
-    # the rule (identical pairs: no SE): the base at 0.01 (50 %), the model at 0.02 (70 %)
-    out = compare(model, base, 2, 4, 10, 0)
-    for s in ("all", "easy", "hard"):
-        assert out[s]["replay"] == pytest.approx(20.0)
-        assert out[s]["all"] == pytest.approx(20.0)
-        assert out[s]["se_pairs"] == pytest.approx(0.0)
-        assert (out[s]["threshold"], out[s]["base_threshold"]) == (0.02, 0.01)
-    other = dict(base, objects=np.roll(objects, 1))
-    with pytest.raises(SystemExit, match="different pairs"):
-        compare(model, other, 2, 4, 10, 0)
-
-
 def test_threshold_pairs_default_to_the_validation_pairs_and_name_known_baselines():
     from adapt.recipe import build_config, threshold_pairs
     from synth.config import ConfigError
@@ -195,55 +108,6 @@ def test_mixed_checkpoint_folder_holds_the_mixed_weights_without_an_operating_po
     assert torch.allclose(load_file(str(folder / "best.safetensors"))["w"], torch.full((3,), 0.5))
     assert "operating_point" not in json.loads((folder / "card.json").read_text())
     assert load_file(str(run / "best.safetensors"))["w"].sum() == 3  # the run is untouched
-
-
-def test_object_gains_average_each_objects_pairs_and_spot_family_members():
-    from object_gains import FAMILY, object_gains
-
-    objects = np.array(["065-a_cups"] * 2 + ["036_wood_block"] * 2)
-    gains = object_gains((np.array([1.0, 0.0, 0.0, 0.0]), objects), (np.zeros(4), objects))
-    assert gains == {"036_wood_block": 0.0, "065-a_cups": 50.0}
-    assert FAMILY.match("065-a_cups") and not FAMILY.match("036_wood_block")
-    with pytest.raises(SystemExit, match="different pairs"):
-        object_gains((np.zeros(4), objects), (np.zeros(4), objects[::-1]))
-
-
-def test_score_vs_sweep_reads_the_cards_threshold_and_checks_the_pair_ids(tmp_path, capsys):
-    import json
-
-    import score_vs_sweep
-
-    ids = ["a/0000", "a/0001", "a/0002", "a/0003"]
-    rows = [
-        {"pair_id": i, "subset": s, "rot_err": e, "failed": False}
-        for i, s, e in zip(ids, ["easy", "easy", "hard", "hard"], [15.0] * 4)
-    ]
-    (tmp_path / "sweep" / "evals").mkdir(parents=True)
-    for key in ("lightglue-n0", "lightglue-n1"):
-        (tmp_path / "sweep" / "evals" / f"{key}.json").write_text(json.dumps({"pairs": rows}))
-    run = tmp_path / "run"
-    run.mkdir()
-    card = {
-        "operating_point": {"match_threshold": 0.1},
-        "matcher": {"name": "lightglue"},
-        "instances": {"train": ["x"]},
-        "steps": 9,
-        "best": {"step": 9},
-    }
-    (run / "card.json").write_text(json.dumps(card))
-    scores = tmp_path / "scores.json"
-    # every pair within 5 deg at the card's 0.1, none at 0.01
-    payload = {"pair_ids": ids, "rot_err": {"0.01": [None] * 4, "0.1": [1.0] * 4}}
-    scores.write_text(json.dumps(payload))
-    argv = ["x", "--sweep", str(tmp_path / "sweep"), "--scores", str(scores), "--run", str(run)]
-    sys.argv = argv
-    assert score_vs_sweep.main() == 0
-    out = capsys.readouterr().out
-    assert "threshold 0.1" in out and "all  100.0/100.0/100.0 vs lightglue-n0" in out
-    assert "all  100.0/100.0/100.0 vs lightglue-n0 0.0/0.0/100.0: +66.7 ± 0.0" in out
-    scores.write_text(json.dumps(dict(payload, pair_ids=ids[::-1])))
-    with pytest.raises(SystemExit, match="other test pairs"):
-        score_vs_sweep.main()
 
 
 def test_grid_scorer_scores_every_threshold_from_one_matching_pass(demo_meshes, tmp_path):

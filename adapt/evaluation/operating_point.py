@@ -12,7 +12,7 @@ only in the weights.
 Why not simply the best value: on 64 validation pairs the grid's scores differ by less than
 their noise, and the costs are not symmetric. Below its best threshold a matcher keeps more
 matches, most of which RANSAC rejects at little cost; above it, pairs lose their pose. Replayed
-on the 21 tuning objects of the YCB sweep (``bench/threshold_rule.py``: six models, stand-in
+on the 21 tuning objects of the YCB sweep (six models, stand-in
 validation sets of 4 objects x 8 + 8 pairs, scored on the held-out tuning objects), the plain
 best value lost on average 1.17 points of mean rot acc against the held-out best threshold and
 the one-SE rule 0.64; doubling the validation pairs took the plain best value only to 0.97, and
@@ -20,7 +20,7 @@ extending the grid down to 0.005 did not help the one-SE rule (0.66). The rule m
 the grid's lowest value there (a fixed 0.01 lost 0.52), but it still looks at the validation
 pairs, so a model whose scores sit elsewhere is not held at 0.01.
 
-Why two standard errors, not one (session 15): replayed the same way on all twelve models of
+Why two standard errors, not one: replayed the same way on all twelve models of
 that sweep, one SE lost 0.79 points on average and two 0.70, and the bad draws are what differ:
 a loss of more than 2 points in 6.8 % of the draws at one SE and 2.5 % at two, more than 3 points
 in 1.3 % and 0.1 %, the worst 8.9 and 4.1 points. One SE lets a single grid value that happens
@@ -48,7 +48,7 @@ from adapt.evaluation.pose import PoseEstimator
 THRESHOLD_GRID: tuple[float, ...] = (0.01, 0.02, 0.05, 0.1, 0.2, 0.3)
 
 #: Paired standard errors below the best grid value that the rule accepts (``eval.threshold_se``).
-#: 2 since session 15; sweeps v5 and v6 ran at 1 (docs/results/operating_point.md).
+#: 2; sweeps v5 and v6 ran at 1 (docs/results/operating_point.md).
 DEFAULT_SE = 2.0
 
 _SE_WORDS = {1.0: "one", 2.0: "two", 3.0: "three"}

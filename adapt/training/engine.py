@@ -383,7 +383,7 @@ class Trainer:
             if self.anchor is not None
             else None,
             "param_names": list(self.param_names),
-            "elapsed_s": self.elapsed_prior + self._session_elapsed(),
+            "elapsed_s": self.elapsed_prior + self._elapsed_this_run(),
             "started_at": self.started_at,
             "world_size": self.env.world_size,
             "amp": self.amp_name,
@@ -490,7 +490,7 @@ class Trainer:
             )
             seed_globals(derive_seed(TAG_RANK, int(c["seed"]), self.env.rank, self.step))
 
-    def _session_elapsed(self) -> float:
+    def _elapsed_this_run(self) -> float:
         return time.perf_counter() - self._t_start if hasattr(self, "_t_start") else 0.0
 
     # ------------------------------------------------------------------ one step
@@ -661,7 +661,7 @@ class Trainer:
                 "last_val": self.last_val,
                 "last_val_step": self.last_val_step,
                 "time": {
-                    "elapsed_s": round(self.elapsed_prior + self._session_elapsed(), 3),
+                    "elapsed_s": round(self.elapsed_prior + self._elapsed_this_run(), 3),
                     "started_at": self.started_at,
                     "updated_at": datetime.datetime.now(datetime.timezone.utc).isoformat(),
                 },
@@ -703,7 +703,7 @@ class Trainer:
 
         Returns a summary: ``steps``, ``best`` (metric, mode, value, step, source), ``last_val``,
         ``skipped_steps`` and ``timings`` (``wall_s``, ``data_wait_s``, ``data_wait_frac``,
-        ``val_s``, ``checkpoint_s``, ``steps_per_s``, ``total_elapsed_s``) of this session.
+        ``val_s``, ``checkpoint_s``, ``steps_per_s``, ``total_elapsed_s``) of this run of the process (a resume starts another).
 
         Raises:
             TrainingError: on divergence (see ``max_bad_steps``), a bad model output, a checkpoint
@@ -825,7 +825,7 @@ class Trainer:
                         self.last_val, self.last_val_step = val, s
                         row.setdefault("step", s)
                         row.setdefault(
-                            "time", round(self.elapsed_prior + self._session_elapsed(), 3)
+                            "time", round(self.elapsed_prior + self._elapsed_this_run(), 3)
                         )
                         row.update({f"val/{k}": v for k, v in val.items()})
                     improved = self._update_best(val, mean_train)
@@ -905,7 +905,7 @@ class Trainer:
         self._checkpoint(False)
 
     def _summary(self, start: int) -> dict:
-        wall = self._session_elapsed()
+        wall = self._elapsed_this_run()
         done = self.step - start
         return {
             "steps": self.step,
