@@ -208,7 +208,8 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     t = summary.get("timings") or {}
     print(
         f"pretrained {summary['steps']} steps in {summary['seconds'] / 60:.1f} min "
-        f"(training {t.get('total_elapsed_s', 0) / 60:.1f} min over all its runs, resumes included); best "
+        f"(training {t.get('total_elapsed_s', 0) / 60:.1f} min over all its runs, resumes "
+        "included); best "
         f"{best.get('metric')} = {best.get('value')} at step {best.get('step')}"
     )
     print(f"checkpoint: {out}/best.safetensors (card: {out}/card.json)")

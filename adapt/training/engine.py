@@ -703,7 +703,8 @@ class Trainer:
 
         Returns a summary: ``steps``, ``best`` (metric, mode, value, step, source), ``last_val``,
         ``skipped_steps`` and ``timings`` (``wall_s``, ``data_wait_s``, ``data_wait_frac``,
-        ``val_s``, ``checkpoint_s``, ``steps_per_s``, ``total_elapsed_s``) of this run of the process (a resume starts another).
+        ``val_s``, ``checkpoint_s``, ``steps_per_s``, ``total_elapsed_s``) of this run of the
+        process (a resume starts another).
 
         Raises:
             TrainingError: on divergence (see ``max_bad_steps``), a bad model output, a checkpoint
