@@ -279,6 +279,21 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_before_after(args: argparse.Namespace) -> int:
+    from adapt.before_after import run_before_after
+
+    res = run_before_after(args.ckpt, args.meshes, args.out, list(args.overrides),
+                           progress=not args.quiet, draw=args.draw)  # fmt: skip
+    print((Path(args.out) / "compare.md").read_text(), end="")
+    print(f"held-out objects: {', '.join(res['test_objects'])}")
+    if args.draw:
+        out = Path(args.out)
+        print(f"pictures, the same pairs before and after: {out / 'zero-shot' / 'matches'} and "
+              f"{out / 'fine-tuned' / 'matches'}")  # fmt: skip
+    print(res["verdict"])
+    return 0
+
+
 def _cmd_confidence(args: argparse.Namespace) -> int:
     from adapt.confidence import train_confidence
 
@@ -663,6 +678,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_confidence)
+
+    p = sub.add_parser(
+        "before-after",
+        help="what a fine-tune gained: it and its base on the objects it never saw",
+        description="Evaluate the fine-tune CKPT and its base (zero-shot, its threshold chosen "
+        "on the fine-tune's validation objects) on the same rendered pairs of every object "
+        "under --meshes that neither trained nor validated it; write OUT/zero-shot, "
+        "OUT/fine-tuned (results, pictures of the same pairs) and OUT/compare.md, and say "
+        "whether the gain is resolved at 2 object-clustered SE.",
+    )
+    p.add_argument("ckpt", help="an `adapt finetune` checkpoint folder")
+    p.add_argument("--meshes", required=True, help="mesh folder holding objects it never saw")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--draw", type=int, default=1, help="pairs per subset drawn before/after")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_config_args(p)
+    p.set_defaults(func=_cmd_before_after)
 
     p = sub.add_parser("weights", help="list every weight file and where it resolves")
     p.set_defaults(func=_cmd_weights)

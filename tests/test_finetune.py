@@ -536,3 +536,41 @@ def test_resume_continues_the_run_as_it_was_configured(finished, meshes, tmp_pat
     card = json.loads((run / "card.json").read_text())
     assert card["steps"] == 6 and card["resumes"] == [{"changed": {"train.steps": [4, 6]}}]
     assert card["instances"] == json.loads((tmp / "ckpt" / "card.json").read_text())["instances"]
+
+
+def test_before_after_compares_the_fine_tune_with_its_base_on_objects_it_never_saw(
+    finished, meshes, tmp_path, capsys
+):
+    """`adapt before-after CKPT`: base and fine-tune on the same held-out pairs, pictures of
+    the same pairs, a paired comparison and a one-line verdict."""
+    tmp = finished[0]
+    card = json.loads((tmp / "ckpt" / "card.json").read_text())
+    out = tmp_path / "ba"
+    args = [
+        "before-after",
+        str(tmp / "ckpt"),
+        "--meshes",
+        str(meshes),
+        "--out",
+        str(out),
+        "--quiet",
+        "eval.pairs_per_object=2",
+        f"data.cache_dir={tmp / 'cache'}",
+    ]
+    rc = main(args)
+    printed = capsys.readouterr().out
+    assert rc == 0
+    ids = {p.parent.relative_to(meshes).as_posix() for p in meshes.rglob("model.obj")}
+    held = ids - set(card["instances"]["train"] + card["instances"]["val"])
+    zero = json.loads((out / "zero-shot" / "results.json").read_text())
+    tuned = json.loads((out / "fine-tuned" / "results.json").read_text())
+    assert sorted(zero["test_objects"]) == sorted(tuned["test_objects"])
+    assert set(zero["test_objects"]) == held and held
+    assert [r["pair_id"] for r in zero["pairs"]] == [r["pair_id"] for r in tuned["pairs"]]
+    point = zero["protocol"]["operating_point"]["match_threshold"]
+    assert point["val_objects"] == card["instances"]["val"]  # the fine-tune's rule and objects
+    assert sorted(p.name for p in (out / "zero-shot" / "matches").iterdir()) == sorted(
+        p.name for p in (out / "fine-tuned" / "matches").iterdir())  # fmt: skip
+    assert "| fine-tuned |" in (out / "compare.md").read_text()
+    last = printed.strip().splitlines()[-1]
+    assert last.startswith(("fine-tuning gained", "fine-tuning LOST", "no gain could be shown"))
