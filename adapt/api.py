@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from adapt.finetuning import finetune
+from adapt.jobs.finetune import finetune
 
 __all__ = ["Image", "Matcher", "as_rgb", "evaluate", "finetune", "load"]
 
@@ -83,12 +83,13 @@ def as_rgb(image: Image) -> np.ndarray:
 
 @dataclass
 class Matcher:
-    """A loaded checkpoint: frozen features + matcher (:class:`adapt.checkpoints.MatchingPipeline`).
+    """A loaded checkpoint: frozen features + matcher
+    (:class:`adapt.training.checkpoint_folder.MatchingPipeline`).
 
     Attributes:
         pipeline: features, matcher, card and device.
         settings: the inference settings applied on top of the card (LightGlue: early exit and
-            pruning, see :func:`adapt.export.lightglue_run_settings`), and why.
+            pruning, see :func:`adapt.jobs.export.lightglue_run_settings`), and why.
     """
 
     pipeline: Any
@@ -146,10 +147,10 @@ def load(
 
     For a LightGlue checkpoint whose layers were fine-tuned, early exit and point pruning are
     turned off unless ``matcher_conf`` sets them: its confidence heads were not trained
-    (:func:`adapt.export.lightglue_run_settings`).
+    (:func:`adapt.jobs.export.lightglue_run_settings`).
     """
-    from adapt.checkpoints import build_pipeline, checkpoint_card, checkpoint_weights
-    from adapt.export import lightglue_run_settings, read_safetensors_card
+    from adapt.jobs.export import lightglue_run_settings, read_safetensors_card
+    from adapt.training.checkpoint_folder import build_pipeline, checkpoint_card, checkpoint_weights
 
     path = Path(ckpt)
     card = read_safetensors_card(path) if path.is_file() else None
@@ -186,14 +187,14 @@ def evaluate(
         draw: pictures of the first ``draw`` pairs per subset in ``out/matches/``.
         **overrides: recipe keys, as sections (``eval={"pairs_per_object": 5}``) or dotted keys.
     """
-    from adapt.evaluation.run import run_eval
-    from adapt.recipe import config_with
+    from adapt.jobs.evaluate import run_eval
+    from adapt.jobs.recipe import config_with
 
     if (meshes is None) == (photos is None):
         raise ValueError("pass exactly one of meshes= (rendered test pairs) or photos=")
     conf = config_with(recipe, overrides)
     if photos is not None:
-        from adapt.evaluation.photos import run_photo_eval
+        from adapt.jobs.evaluate_photos import run_photo_eval
 
         return run_photo_eval(photos, str(ckpt), conf, out, progress, draw)
     return run_eval(meshes, str(ckpt), conf, out, progress, draw)

@@ -8,6 +8,7 @@ both. Every subcommand has ``--help``.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -42,7 +43,7 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 def _cmd_render(args: argparse.Namespace) -> int:
     import shutil
 
-    from adapt.recipe import build_config
+    from adapt.jobs.recipe import build_config
     from synth.pipeline import RenderJobError, parse_shard, run_render
     from synth.preview import contact_sheet
 
@@ -122,8 +123,8 @@ def _cmd_demo_meshes(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------------------- finetune
 def _cmd_finetune(args: argparse.Namespace) -> int:
-    from adapt.finetuning import resume_config, run_finetune
-    from adapt.recipe import build_config
+    from adapt.jobs.finetune import resume_config, run_finetune
+    from adapt.jobs.recipe import build_config
 
     conf = build_config(args.recipe, args.overrides, matcher=args.matcher)
     if args.instances is not None:
@@ -167,7 +168,7 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
 def _cmd_pretrain(args: argparse.Namespace) -> int:
     import json
 
-    from adapt.pretrain import (
+    from adapt.jobs.pretrain import (
         build_pretrain_config,
         evaluate_checkpoint,
         export_checkpoint,
@@ -224,7 +225,7 @@ MIN_MATCH_SIDE = 32
 
 
 def _cmd_scenes(args: argparse.Namespace) -> int:
-    from adapt.pretrain import write_scene_corpus
+    from adapt.jobs.pretrain import write_scene_corpus
     from synth.outputs import check_output_dir
 
     check_output_dir(args.out, "--out")
@@ -237,9 +238,9 @@ def _cmd_scenes(args: argparse.Namespace) -> int:
 
 
 def _cmd_match(args: argparse.Namespace) -> int:
-    from adapt.checkpoints import load_pipeline
     from adapt.evaluation.pose import PoseEstimator
-    from adapt.viz import draw_pose_matches, epipolar_inliers
+    from adapt.evaluation.viz import draw_pose_matches, epipolar_inliers
+    from adapt.training.checkpoint_folder import load_pipeline
     from synth.dataset import read_image
     from synth.outputs import check_output_file
 
@@ -273,14 +274,14 @@ def _cmd_match(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from adapt.export import export_checkpoint
+    from adapt.jobs.export import export_checkpoint
 
     print(export_checkpoint(args.ckpt, args.format, args.out, which=args.which).message())
     return 0
 
 
 def _cmd_before_after(args: argparse.Namespace) -> int:
-    from adapt.before_after import run_before_after
+    from adapt.studies.before_after import run_before_after
 
     res = run_before_after(args.ckpt, args.meshes, args.out, list(args.overrides),
                            progress=not args.quiet, draw=args.draw)  # fmt: skip
@@ -295,7 +296,7 @@ def _cmd_before_after(args: argparse.Namespace) -> int:
 
 
 def _cmd_confidence(args: argparse.Namespace) -> int:
-    from adapt.confidence import train_confidence
+    from adapt.jobs.confidence import train_confidence
 
     conf = {k: v for k, v in (("steps", args.steps), ("lr", args.lr)) if v is not None}
     entry = train_confidence(args.ckpt, args.meshes, args.out, conf, progress=not args.quiet)
@@ -309,9 +310,21 @@ def _cmd_confidence(args: argparse.Namespace) -> int:
 
 
 def _cmd_weights(args: argparse.Namespace) -> int:
-    from adapt.weights import format_weights_table, weights_table
+    from adapt.core.weights import format_weights_table, weights_table
+    from adapt.training.checkpoint_folder import card_title, label, model_title
 
-    print(format_weights_table(weights_table()))
+    rows = weights_table()
+    for r in rows:
+        if r["status"] != "ok":
+            continue
+        if r["kind"] == "base":  # a checkpoint folder: its card says what it is
+            card = Path(r["path"]).parent / "card.json"
+            r["what"] = card_title(json.loads(card.read_text())) if card.is_file() else None
+        elif r["name"].startswith("lightglue-"):
+            local = r["name"].split("-", 1)[1].replace("aliked", "ALIKED").replace("disk", "DISK")
+            origin = {"guidance": "no DINOv2", "features": local, "init": "bundled weights"}
+            r["what"] = model_title(label("lightglue"), origin)
+    print(format_weights_table(rows))
     return 0
 
 
@@ -334,7 +347,7 @@ def _eval_flags(args: argparse.Namespace) -> list[str]:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from adapt.evaluation.run import build_eval_config, format_eval_table, run_eval
+    from adapt.jobs.evaluate import build_eval_config, format_eval_table, run_eval
 
     overrides = list(args.overrides) + _eval_flags(args)
     if args.which is not None:
@@ -345,7 +358,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.meshes is None and args.photos is None:
         raise ConfigError("pass --meshes (rendered test pairs) or --photos (COLMAP models)")
     if args.photos is not None:
-        from adapt.evaluation.photos import run_photo_eval
+        from adapt.jobs.evaluate_photos import run_photo_eval
 
         # --meshes beside --photos: the rendered validation objects of eval.val_ids
         results = run_photo_eval(
@@ -361,8 +374,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from adapt.evaluation.run import build_eval_config
-    from adapt.sweep import prepare_sweep, run_sweep
+    from adapt.jobs.evaluate import build_eval_config
+    from adapt.studies.sweep import prepare_sweep, run_sweep
 
     conf = build_eval_config(args.recipe, list(args.overrides) + _eval_flags(args))
     if args.prepare:
@@ -375,7 +388,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from adapt.report import merge_sweeps, write_report
+    from adapt.studies.report import merge_sweeps, write_report
 
     if args.merge:
         merged = merge_sweeps(args.merge, args.dir)
@@ -392,7 +405,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from adapt.compare import compare_markdown, compare_runs, load_runs
+    from adapt.studies.compare import compare_markdown, compare_runs, load_runs
 
     runs = [run for spec in args.runs for run in load_runs(spec)]
     result = compare_runs(runs, ref=args.ref, common=args.common, allow=args.allow or [])
@@ -815,17 +828,17 @@ def describe_error(e: BaseException) -> tuple[int, str]:
 
 
 def _input_errors() -> tuple[type[BaseException], ...]:
-    from adapt.checkpoints import CheckpointMismatch
-    from adapt.compare import CompareError
-    from adapt.evaluation.run import EvalError
-    from adapt.export import ExportError
-    from adapt.finetuning import FinetuneError
-    from adapt.homography import ImageSourceError
-    from adapt.megadepth import MegaDepthError
-    from adapt.pretrain import PretrainError
-    from adapt.sweep import SweepError
+    from adapt.core.weights import WeightsNotFound
+    from adapt.jobs.evaluate import EvalError
+    from adapt.jobs.export import ExportError
+    from adapt.jobs.finetune import FinetuneError
+    from adapt.jobs.pretrain import PretrainError
+    from adapt.pairs.homography import ImageSourceError
+    from adapt.pairs.megadepth import MegaDepthError
+    from adapt.studies.compare import CompareError
+    from adapt.studies.sweep import SweepError
+    from adapt.training.checkpoint_folder import CheckpointMismatch
     from adapt.training.lock import RunLocked
-    from adapt.weights import WeightsNotFound
     from synth.dataset import DatasetError
     from synth.meshes import MeshError
     from synth.outputs import OutputPathError

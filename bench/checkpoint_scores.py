@@ -28,13 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
-from adapt.data import MatchingPairs
-from adapt.device import resolve_device
+from adapt.core.device import resolve_device
 from adapt.evaluation.evaluate import EvalResult
 from adapt.evaluation.metrics import paired_difference
 from adapt.evaluation.operating_point import THRESHOLD_GRID, grid_results, rotation_hits
 from adapt.evaluation.pose import PoseEstimator
-from adapt.evaluation.run import (
+from adapt.jobs.evaluate import (
     FeatureBank,
     build_eval_config,
     evaluate_model,
@@ -44,6 +43,8 @@ from adapt.evaluation.run import (
     scan_loadable,
     validate_threshold,
 )
+from adapt.pairs.rendered import MatchingPairs
+from synth.dataset import read_json
 from synth.gt import KeypointLabeler
 
 
@@ -269,7 +270,7 @@ def main() -> int:
     ap.add_argument("--out", required=True, help="JSON file for the scores")
     args = ap.parse_args()
 
-    split = json.loads(Path(args.split).read_text())["split"]
+    split = read_json(args.split)["split"]
     run = Path(args.run)
     card = json.loads((run / "card.json").read_text())
     # the options are checked against the run's checkpoints before any rendering or scoring

@@ -27,10 +27,10 @@ import torch
 
 import adapt
 from adapt.cli import configure_cpu_runtime
-from adapt.data import _view_tensors, collate
 from adapt.evaluation.evaluate import THRESHOLDS, pose_outcome
 from adapt.evaluation.metrics import pose_accuracy
 from adapt.evaluation.pose import PoseEstimator
+from adapt.pairs.rendered import _view_tensors, collate
 from synth.dataset import PairDataset
 
 #: LightGlue's own early-exit / pruning settings (kornia's and the reference's defaults).

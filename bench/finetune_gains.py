@@ -18,17 +18,17 @@ from pathlib import Path
 
 import numpy as np
 
-from adapt.checkpoints import build_matcher, checkpoint_card, checkpoint_weights
 from adapt.cli import configure_cpu_runtime
-from adapt.data import FrozenFeatures, MatchingPairs, render_sets
-from adapt.device import resolve_device
+from adapt.core.device import resolve_device
 from adapt.evaluation.evaluate import evaluate_pairs, matcher_fn
 from adapt.evaluation.metrics import paired_difference, resolvable_difference
 from adapt.evaluation.pose import PoseEstimator
-from adapt.finetuning import FinetuneJob
+from adapt.jobs.finetune import FinetuneJob
+from adapt.jobs.recipe import build_config
 from adapt.models import get_matcher
-from adapt.recipe import build_config
+from adapt.pairs.rendered import FrozenFeatures, MatchingPairs, render_sets
 from adapt.training.checkpoint import load_weights
+from adapt.training.checkpoint_folder import build_matcher, checkpoint_card, checkpoint_weights
 from synth.gt import KeypointLabeler
 from synth.meshes import scan_meshes
 

@@ -22,7 +22,7 @@ compared with the retrained original, trained here too. ``--only original`` / ``
 variant`` train one of the two and stop, so that both can train side by side on two cores:
 
     A=".venv/bin/python bench/finetune_variant.py --meshes ../shared/meshes/ycb \\
-        --original omniglue:10 --split docs/results/ycb_sweep_v8/results.json \\
+        --original omniglue:10 --split docs/results/ycb_sweep_v10/results.json.gz \\
         --out runs/variant_focus data.focus.factor=3 data.focus.subsets=[easy]"
     $A --only original & $A --only variant & wait; $A
 
@@ -59,9 +59,10 @@ from gains_by_zero_shot import gains_by_zero_shot, pooled_precision, table_lines
 
 from adapt.evaluation.evaluate import THRESHOLDS  # noqa: E402
 from adapt.evaluation.metrics import paired_difference  # noqa: E402
-from adapt.recipe import recipe_checks, recipe_schema  # noqa: E402
-from adapt.report import paired_gain  # noqa: E402
+from adapt.jobs.recipe import recipe_checks, recipe_schema  # noqa: E402
+from adapt.studies.report import paired_gain  # noqa: E402
 from synth.config import check_values, deep_update, merge, parse_overrides  # noqa: E402
+from synth.dataset import read_json  # noqa: E402
 
 #: per-pair fields kept from a scoring (enough for every number this script prints)
 ROW_FIELDS = ("mesh_id", "pair_id", "subset", "rot_err", "n_matches", "n_predicted", "n_correct")
@@ -79,8 +80,8 @@ def train_variant(
 ) -> None:
     """Fine-tune ``conf`` into ``folder`` from ``base`` (a checkpoint folder; None: the
     matcher's shipped base), resuming a partial run; a finished one is kept."""
-    from adapt.finetuning import FinetuneJob
-    from adapt.sweep import run_state
+    from adapt.jobs.finetune import FinetuneJob
+    from adapt.studies.sweep import run_state
 
     state = run_state(folder, conf, base)
     if state == "finished":
@@ -95,7 +96,7 @@ def train_variant(
 def sweep_finetune_conf(meshes: str, results: dict[str, Any], spec: str) -> dict[str, Any]:
     """The config a sweep gave its fine-tune ``spec`` (``MATCHER:N``), built again from the
     sweep's ``results.json`` (its config; the split it records must come out the same)."""
-    from adapt.sweep import plan_sweep
+    from adapt.studies.sweep import plan_sweep
 
     matcher, _, n = spec.partition(":")
     if not n.isdigit() or int(n) == 0:
@@ -113,7 +114,7 @@ def sweep_finetune_conf(meshes: str, results: dict[str, Any], spec: str) -> dict
 def run_base_of(card: dict[str, Any]) -> Path | None:
     """The base checkpoint a fine-tune's card started from where it is not its matcher's shipped
     base (None: the shipped base or LightGlue's bundled weights)."""
-    from adapt.checkpoints import BASE_DIR
+    from adapt.training.checkpoint_folder import BASE_DIR
 
     entry = card.get("base") or {}
     if entry.get("kind") != "checkpoint" or not entry.get("path"):
@@ -254,13 +255,13 @@ def main() -> int:
 
     from checkpoint_scores import GridScorer
 
-    from adapt.sweep import given_base
+    from adapt.studies.sweep import given_base
 
     out = Path(args.out)
     for given, path in (("--split", args.split), ("--run", args.run and f"{args.run}/card.json")):
         if path and not Path(path).is_file():
             raise SystemExit(f"{given}: {path} is not a file (a sweep's results.json / a run)")
-    results = json.loads(Path(args.split).read_text())
+    results = read_json(args.split)
     split = results["split"]
     tuning = split.get("tune") or []
     if not tuning:

@@ -11,9 +11,9 @@ import argparse
 import time
 
 from adapt.evaluation.evaluate import evaluate_pairs
-from adapt.evaluation.photos import photo_test_pairs
 from adapt.evaluation.pose import PoseEstimator
-from adapt.evaluation.run import build_eval_config, load_eval_model
+from adapt.jobs.evaluate import build_eval_config, load_eval_model
+from adapt.jobs.evaluate_photos import photo_test_pairs
 
 
 def main() -> None:

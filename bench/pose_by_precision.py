@@ -15,7 +15,7 @@ import sys
 
 import numpy as np
 
-from adapt.report import load_results
+from adapt.studies.report import load_results
 
 
 def pose_by_precision(pairs: list[dict], th: float = 5.0) -> dict[str, list[float]]:

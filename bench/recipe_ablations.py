@@ -14,17 +14,20 @@ Each setting is the recipe plus a few overrides. For every setting this runs
 Finished fine-tunes and evaluations are reused, so an interrupted run continues where it stopped.
 
     .venv/bin/python bench/recipe_ablations.py --meshes ../shared/meshes/ycb \\
-        --split docs/results/ycb_sweep/results.json --out runs/ablations [--only mix_hard,...]
+        --split docs/results/ycb_sweep_v10/results.json.gz --out runs/ablations \\
+        [--only mix_hard,...]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from synth.dataset import read_json  # noqa: E402
 
 #: name -> overrides of the recipe. ``default`` is the recipe as it is.
 SETTINGS: dict[str, list[str]] = {
@@ -94,7 +97,7 @@ def main() -> int:
     ap.add_argument("overrides", nargs="*", help="key=value for every run (e.g. cache dirs)")
     args = ap.parse_args()
 
-    split = json.loads(Path(args.split).read_text())["split"]
+    split = read_json(args.split)["split"]
     pool = split["train_pool"]
     # Newer sweeps record their tuning objects, disjoint from every other role by construction.
     tuning = split["tune"] if split.get("tune") else pool[args.tuning_from :]

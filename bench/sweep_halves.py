@@ -7,7 +7,7 @@ model's gain in the mean of rot acc@5/10/20 over its zero-shot row is given on b
 on all pairs (points +- paired SE, object-clustered SE in brackets; bold at 2 paired SE).
 
     .venv/bin/python bench/sweep_halves.py runs/sweep_ycb_v9 --first 20 \\
-        --out docs/results/ycb_sweep_v9/halves.md
+        --out docs/results/ycb_sweep_v10/halves.md
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from adapt.evaluation.metrics import clustered_difference, paired_difference
-from adapt.report import (
+from adapt.studies.report import (
     check_protocols,
     label,
     label_subset,
@@ -36,7 +36,7 @@ def pair_index(key: str) -> int:
 
 def gain_cell(a: dict[str, float], b: dict[str, float], keep: Callable[[str], bool]) -> str:
     """``+G +- SE (object SE)`` of ``b - a`` (per-pair outcomes of
-    :func:`adapt.report.mean_success_by_pair`) on the pair keys both have and ``keep``
+    :func:`adapt.studies.report.mean_success_by_pair`) on the pair keys both have and ``keep``
     accepts."""
     keys = sorted(k for k in b if k in a and keep(k))
     if not keys:

@@ -1,13 +1,14 @@
 """Two sweeps of one split, model by model: what a recipe change did to each cell.
 
 Each model key present in both sweeps (``omniglue-n10``, ...) is compared with itself on the
-test pairs the two share (``adapt.compare``): the mean of rot acc@5/10/20 in each sweep and the
-difference with its paired and object-clustered standard errors, per subset and over all pairs.
+test pairs the two share (``adapt.studies.compare``): the mean of rot acc@5/10/20 in each sweep
+and the difference with its paired and object-clustered standard errors, per subset and over all
+pairs.
 Models scored under another operating point (each sweep picks its fine-tune's threshold on the
 validation objects) are compared as scored: that is part of what the recipe changed.
 
     .venv/bin/python bench/sweep_versions.py docs/results/ycb_sweep docs/results/ycb_sweep_v6 \\
-        --names v5 v6 --out docs/results/ycb_sweep_v6/versus_v5.md
+        --names v5 v6 --out runs/versus_v5.md
 """
 
 from __future__ import annotations
@@ -18,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from adapt.compare import CompareError, EvalRun, compare_runs, load_runs
-from adapt.report import label
+from adapt.studies.compare import CompareError, EvalRun, compare_runs, load_runs
+from adapt.studies.report import label
 
 
 def _cell(key: str) -> tuple[str, str]:

@@ -22,9 +22,9 @@ import time
 from pathlib import Path
 
 from adapt.cli import configure_cpu_runtime
-from adapt.data import MatchingPairs, render_sets
-from adapt.finetuning import FinetuneJob
-from adapt.recipe import build_config
+from adapt.jobs.finetune import FinetuneJob
+from adapt.jobs.recipe import build_config
+from adapt.pairs.rendered import MatchingPairs, render_sets
 from synth.gt import KeypointLabeler
 
 

@@ -26,7 +26,7 @@ from finetune_variant import card_threshold  # noqa: E402
 
 from adapt.evaluation.evaluate import THRESHOLDS  # noqa: E402
 from adapt.evaluation.metrics import paired_difference  # noqa: E402
-from adapt.report import success_by_pair  # noqa: E402
+from adapt.studies.report import success_by_pair  # noqa: E402
 
 
 def own_rows(folder: Path) -> dict[str, list[dict[str, Any]]]:

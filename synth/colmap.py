@@ -11,7 +11,7 @@ All views of an object share its world frame (the object centre at the origin), 
 holds every view of every pair. Every rendered view has the same intrinsics, fixed by
 ``render.camera`` ``width``, ``height`` and ``fov_deg`` (the scale jitter moves the camera, it does
 not zoom); each view still gets its own camera entry. ``adapt eval --photos`` reads such models
-back (:mod:`adapt.colmap`); for renders, that round trip is exact up to float printing.
+back (:mod:`adapt.pairs.colmap`); for renders, that round trip is exact up to float printing.
 
 Conventions (what COLMAP stores vs this project):
 

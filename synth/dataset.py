@@ -8,6 +8,7 @@ byte-identical.
 
 from __future__ import annotations
 
+import gzip
 import io
 import json
 import os
@@ -51,6 +52,32 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 def write_json(path: Path, obj: Any) -> None:
     atomic_write_bytes(Path(path), (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
+
+
+def json_file(path: str | Path) -> Path | None:
+    """The file that holds the JSON named ``path``: ``path`` itself, else ``path.gz`` beside it
+    (results kept in docs/ are gzip-compressed, and every command that takes a ``results.json``
+    takes them by either name); None when neither exists."""
+    p = Path(path)
+    if p.is_file():
+        return p
+    gz = p.with_name(p.name + ".gz")
+    return gz if p.suffix != ".gz" and gz.is_file() else None
+
+
+def read_json(path: str | Path) -> Any:
+    """The JSON named ``path`` (see :func:`json_file`), gzip-compressed or not.
+
+    Raises:
+        FileNotFoundError: neither ``path`` nor ``path.gz`` exists.
+    """
+    p = json_file(path)
+    if p is None:
+        raise FileNotFoundError(f"no {path} (nor {path}.gz)")
+    if p.suffix == ".gz":
+        with gzip.open(p, "rt", encoding="utf-8") as f:
+            return json.load(f)
+    return json.loads(p.read_text())
 
 
 def encode_png(image: np.ndarray) -> bytes:

@@ -12,7 +12,7 @@ import torch
 
 import adapt
 from adapt.cli import main
-from adapt.viz import GREEN, RED, draw_pose_matches, pose_title
+from adapt.evaluation.viz import GREEN, RED, draw_pose_matches, pose_title
 from synth.config import ConfigError
 from synth.dataset import read_image
 
@@ -30,7 +30,7 @@ def trained(tiny_finetune) -> tuple[Path, Path, dict, dict]:
 
 
 def test_finetune_from_python_uses_the_cli_config(trained):
-    from adapt.recipe import build_config
+    from adapt.jobs.recipe import build_config
 
     ckpt, cache, summary, tiny = trained
     assert summary["steps"] == 2 and summary["out"] == str(ckpt)
@@ -57,7 +57,7 @@ def test_evaluate_from_python_equals_the_cli(trained, meshes, tmp_path, monkeypa
         drawn.append((Path(out).name.split("_")[0], label, len(p0), inliers, rot_err))
         return draw_pose_matches(image0, image1, p0, p1, inliers, rot_err, out, label)
 
-    monkeypatch.setattr("adapt.viz.draw_pose_matches", spy)
+    monkeypatch.setattr("adapt.evaluation.viz.draw_pose_matches", spy)
     res = adapt.evaluate(ckpt, out=tmp_path / "py", meshes=meshes, progress=False, draw=1, **ev)
     args = ["eval", "--meshes", str(meshes), "--ckpt", str(ckpt), "--out", str(tmp_path / "cli"),
             "--quiet", *(f"{k}={v}" for k, v in ev.items())]  # fmt: skip

@@ -2,8 +2,9 @@
 
 * no import circle among the modules of ``synth`` and ``adapt``;
 * ``synth`` never imports ``adapt`` (the renderer knows nothing of matchers);
-* the bottom of ``adapt`` (features, models, the protocol, device and weights lookup) imports
-  nothing of ``adapt`` above it;
+* the folders of ``adapt`` are the layers of docs/architecture.md (:data:`LAYERS`): every module
+  lives in a layer's folder (only the command line and the API at the package root), and imports
+  only from its own layer and the ones below it;
 * only the command line imports ``adapt.cli``.
 """
 
@@ -14,8 +15,29 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: Modules (prefixes) at the bottom of adapt: they may import each other and synth, nothing else.
-BOTTOM = ("adapt.features", "adapt.models", "adapt.protocol", "adapt.device", "adapt.weights")
+#: Package -> its layer (docs/architecture.md); the modules at adapt's root are the top layer.
+LAYERS = {
+    "synth": 0,
+    "adapt.core": 1,
+    "adapt.features": 1,
+    "adapt.models": 1,
+    "adapt.pairs": 2,
+    "adapt.training": 2,
+    "adapt.evaluation": 2,
+    "adapt.jobs": 3,
+    "adapt.studies": 4,
+}
+#: The top layer: the package root's modules.
+TOP = 5
+ROOT_MODULES = {"adapt", "adapt.__main__", "adapt.api", "adapt.cli"}
+
+
+def layer_of(module: str) -> int:
+    """The layer of a module: that of the package folder it lives in, else the top."""
+    for package, layer in LAYERS.items():
+        if module == package or module.startswith(package + "."):
+            return layer
+    return TOP
 
 
 def modules() -> dict[str, Path]:
@@ -122,17 +144,36 @@ def test_synth_knows_nothing_of_adapt():
     assert {m: d for m, d in bad.items() if d} == {}
 
 
-def test_bottom_layer_imports_only_the_bottom():
-    def bottom(m: str) -> bool:
-        return any(m == p or m.startswith(p + ".") for p in BOTTOM)
+def test_every_module_lives_in_a_layer_folder():
+    at_root = {m for m in modules() if m.startswith("adapt") and layer_of(m) == TOP}
+    assert at_root <= ROOT_MODULES, f"put {sorted(at_root - ROOT_MODULES)} in a layer's folder"
+    folders = {p.name for p in (ROOT / "adapt").iterdir() if (p / "__init__.py").is_file()}
+    assert {f"adapt.{f}" for f in folders} == {k for k in LAYERS if k.startswith("adapt.")}
 
-    bad = {}
-    for m, deps in import_graph().items():
-        if bottom(m):
-            up = sorted(d for d in deps if d.startswith("adapt") and not bottom(d) and d != "adapt")
-            if up:
-                bad[m] = up
-    assert bad == {}
+
+def upward_imports(graph: dict[str, set[str]]) -> dict[str, list[str]]:
+    """Module -> what it imports from a higher layer (the package ``adapt`` itself excepted:
+    its lazy re-exports are the API's)."""
+    out = {}
+    for m, deps in graph.items():
+        up = sorted(d for d in deps if layer_of(d) > layer_of(m) and d != "adapt")
+        if up:
+            out[m] = up
+    return out
+
+
+def test_a_module_imports_only_its_layer_and_below():
+    assert upward_imports(import_graph()) == {}
+
+
+def test_layer_check_sees_an_upward_import():
+    graph = {
+        "adapt.pairs.rendered": {"adapt.jobs.finetune", "adapt.core.device"},
+        "adapt.jobs.finetune": {"adapt.pairs.rendered"},
+        "synth.render": {"adapt.cli"},
+    }
+    assert upward_imports(graph) == {"adapt.pairs.rendered": ["adapt.jobs.finetune"],
+                                     "synth.render": ["adapt.cli"]}  # fmt: skip
 
 
 def test_only_the_command_line_imports_the_cli():

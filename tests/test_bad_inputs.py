@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import torch
 
-from adapt.checkpoints import MatchingPipeline, resize_long_side, to_original_pixels
 from adapt.cli import main
 from adapt.training import checkpoint as ckpt
+from adapt.training.checkpoint_folder import MatchingPipeline, resize_long_side, to_original_pixels
 from synth import dataset as ds
 from synth.outputs import OutputPathError, check_output_dir, check_output_file
 from synth.procedural import write_demo_meshes
@@ -52,7 +52,7 @@ def test_truncated_texture_skips_that_object_and_renders_the_rest(two_meshes, tm
 
 
 def test_truncated_texture_is_skipped_by_finetune_and_eval_checks(two_meshes):
-    from adapt.finetuning import check_loadable
+    from adapt.jobs.finetune import check_loadable
     from synth.meshes import scan_meshes
 
     truncate(two_meshes / "box" / "box_000" / "texture.png", 3000)

@@ -12,7 +12,14 @@ import numpy as np
 import pytest
 
 from adapt.cli import main
-from adapt.colmap import ColmapCamera, ColmapError, find_models, pick_pairs, read_model, undistort
+from adapt.pairs.colmap import (
+    ColmapCamera,
+    ColmapError,
+    find_models,
+    pick_pairs,
+    read_model,
+    undistort,
+)
 from synth.cameras import rotation_angle_deg
 from synth.colmap import (
     COLMAP_PIXEL_OFFSET,
@@ -135,8 +142,8 @@ def test_pick_pairs_by_rotation(rendered):
 def test_eval_photos_matches_rendered_eval(rendered, tmp_path, capsys):
     """`adapt eval --photos` on the COLMAP models of renders scores a render's own pair (its two
     views) exactly as the rendered-pair evaluation does."""
-    from adapt.data import FrozenFeatures, MatchingPairs
     from adapt.evaluation.evaluate import evaluate_pairs, mnn_fn
+    from adapt.pairs.rendered import FrozenFeatures, MatchingPairs
 
     out = tmp_path / "photos"
     args = ["eval", "--photos", str(rendered / "colmap"), "--ckpt", "sift+mnn", "--out", str(out),
@@ -205,9 +212,9 @@ def test_eval_photos_validates_a_zero_shot_threshold_on_rendered_objects(rendere
 def test_photo_pairs_score_as_the_photo_eval_does(rendered):
     """PhotoPairs items carry the rendered pairs' layout, so evaluate_pairs scores photos: no
     labels (precision undefined), COLMAP's relative pose, intrinsics of the matched photo."""
-    from adapt.data import FrozenFeatures, collate
     from adapt.evaluation.evaluate import evaluate_pairs, mnn_fn
-    from adapt.evaluation.photo_pairs import PhotoPairs
+    from adapt.pairs.photos import PhotoPairs
+    from adapt.pairs.rendered import FrozenFeatures, collate
 
     feats = FrozenFeatures({"extractor": {"name": "sift", "max_keypoints": 128}, "cache_dir": None})
     pairs = PhotoPairs(rendered / "colmap", feats, ["easy", "hard"], {"easy": 2, "hard": 0})

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from adapt.cli import main
-from adapt.compare import CompareError, compare_markdown, compare_runs, load_runs
 from adapt.evaluation.metrics import clustered_difference, paired_difference
-from adapt.evaluation.run import RESULTS_FORMAT as EVAL_FORMAT
-from adapt.sweep import RESULTS_FORMAT as SWEEP_FORMAT
+from adapt.jobs.evaluate import RESULTS_FORMAT as EVAL_FORMAT
+from adapt.studies.compare import CompareError, compare_markdown, compare_runs, load_runs
+from adapt.studies.sweep import RESULTS_FORMAT as SWEEP_FORMAT
 
 CONFIG = {
     "render": {"background": {"kind": "black"}, "platform": "osmesa"},

@@ -10,8 +10,8 @@ import torch
 
 import adapt
 from adapt.cli import main
-from adapt.confidence import ConfidenceError, confidence_targets
-from adapt.export import export_checkpoint
+from adapt.jobs.confidence import ConfidenceError, confidence_targets
+from adapt.jobs.export import export_checkpoint
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
@@ -55,7 +55,7 @@ def test_only_the_heads_train_and_they_learn(tuned, demo_meshes, capsys):
 
 
 def test_refuses_other_meshes(tuned, tmp_path):
-    from adapt.confidence import train_confidence
+    from adapt.jobs.confidence import train_confidence
     from synth.procedural import write_demo_meshes
 
     write_demo_meshes(tmp_path / "meshes" / "other", n=4, seed=0)  # other mesh ids

@@ -49,8 +49,8 @@ def test_every_shipped_recipe_builds(path):
     """A shipped recipe loads under its command's keys and value checks (a typo in a key or a
     value out of range fails here, not hours into a run). ``pretrain_*`` are ``adapt pretrain``'s;
     the others are ``adapt finetune`` / ``eval`` / ``sweep``'s."""
-    from adapt.pretrain import build_pretrain_config
-    from adapt.recipe import build_config
+    from adapt.jobs.pretrain import build_pretrain_config
+    from adapt.jobs.recipe import build_config
 
     build = build_pretrain_config if path.stem.startswith("pretrain") else build_config
     conf = build(path.stem)

@@ -1,11 +1,11 @@
-"""The one device rule (adapt.device.resolve_device), CUDA faked where the machine has none."""
+"""The one device rule (adapt.core.device.resolve_device), CUDA faked where the machine has none."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from adapt.device import resolve_device
+from adapt.core.device import resolve_device
 from synth.config import ConfigError
 
 

@@ -9,9 +9,9 @@ from __future__ import annotations
 import pytest
 import torch
 
+from adapt.core.weights import WeightsNotFound
 from adapt.features import dino as dino_mod
 from adapt.features.dino import DINOV2_SPECS, DinoV2, DinoViT, spec_from_state_dict
-from adapt.weights import WeightsNotFound
 
 H, W = 120, 160
 

@@ -429,7 +429,7 @@ import numpy as np, torch
 sys.path.insert(0, {tests!r})
 torch.set_num_threads(1)
 from synthetic_pairs import homography_pair
-from adapt.data import collate
+from adapt.pairs.rendered import collate
 from adapt.models import get_matcher
 from adapt.training import Trainer
 from safetensors.torch import save_file

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from adapt.cli import main
-from adapt.evaluation.run import EvalError, held_out_objects, parse_baselines
+from adapt.jobs.evaluate import EvalError, held_out_objects, parse_baselines
 from synth.meshes import scan_meshes
 
 TINY = [
@@ -181,7 +181,7 @@ def test_unknown_checkpoint(meshes, cache, tmp_path, capsys):
 
 
 def test_match_threshold_and_keypoints_apply_to_every_learned_matcher(tmp_path):
-    from adapt.evaluation.run import build_eval_config, load_eval_model
+    from adapt.jobs.evaluate import build_eval_config, load_eval_model
 
     conf = build_eval_config("quick", [f"data.cache_dir={tmp_path}", "eval.match_threshold=0.02"])
     card_kpts = load_eval_model("superglue", conf).features.conf["extractor"]["max_keypoints"]
@@ -210,7 +210,7 @@ def test_match_threshold_and_keypoints_apply_to_every_learned_matcher(tmp_path):
 
 def test_a_misspelt_matcher_in_match_threshold_is_refused(tmp_path):
     """`eval.match_threshold={lightglu: 0.02}` would leave lightglue at its own threshold."""
-    from adapt.evaluation.run import build_eval_config, fixed_match_threshold, load_eval_model
+    from adapt.jobs.evaluate import build_eval_config, fixed_match_threshold, load_eval_model
     from adapt.models import MATCHERS
     from synth.config import ConfigError
 
@@ -251,7 +251,7 @@ HAND_ROWS = [
 
 
 def test_rotation_and_max_error_accuracies_on_hand_made_rows():
-    from adapt.evaluation.run import restore_pairs, summarise
+    from adapt.jobs.evaluate import restore_pairs, summarise
 
     summ = summarise(restore_pairs(HAND_ROWS))["all"]
     # rotation below 5 / 10 / 20: {a/0, a/1} / {a/0, a/1} / {a/0, a/1, b/0} of 4 pairs
@@ -262,7 +262,7 @@ def test_rotation_and_max_error_accuracies_on_hand_made_rows():
 
 
 def test_eval_table_names_the_error_of_each_accuracy():
-    from adapt.evaluation.run import format_eval_table, restore_pairs, summarise
+    from adapt.jobs.evaluate import format_eval_table, restore_pairs, summarise
 
     results = {
         "model": {"name": "m", "kind": "baseline", "matcher": "mnn", "guidance": "none"},

@@ -11,7 +11,7 @@ import torch
 
 import adapt
 from adapt.cli import main
-from adapt.export import ExportError, export_checkpoint, kornia_state_dict
+from adapt.jobs.export import ExportError, export_checkpoint, kornia_state_dict
 from adapt.models import get_matcher
 from adapt.training.checkpoint import save_weights, write_card
 from synth.dataset import PairDataset

@@ -11,6 +11,14 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from adapt.core.weights import (
+    WeightsNotFound,
+    bundled_weight,
+    format_weights_table,
+    load_state_dict_file,
+    sha256_file,
+    weights_table,
+)
 from adapt.features import get_extractor
 from adapt.features.base import to_fixed_size
 from adapt.features.superpoint import (
@@ -18,14 +26,6 @@ from adapt.features.superpoint import (
     greedy_nms,
     sample_descriptors,
     semi_to_heatmap,
-)
-from adapt.weights import (
-    WeightsNotFound,
-    bundled_weight,
-    format_weights_table,
-    load_state_dict_file,
-    sha256_file,
-    weights_table,
 )
 from synth.config import ConfigError
 
@@ -406,7 +406,7 @@ def test_weights_table(tmp_path, monkeypatch):
     assert "dl.fbaipublicfiles.com/dinov2/dinov2_vitb14" in rows["dinov2-vitb14"]["reason"]
     # the shipped bases resolve where adapt finetune --base and the sweep read them (this row
     # used to look in checkpoints/base/omniglue-base/ and report them missing)
-    from adapt.checkpoints import BASE_DIR
+    from adapt.training.checkpoint_folder import BASE_DIR
 
     for name in ("omniglue", "superglue"):
         row = rows[f"{name}-base"]
@@ -429,10 +429,10 @@ def test_missing_weight_files_say_which_key_or_package_to_fix(tmp_path, monkeypa
     """A configured path that does not exist names its config key (not a bare errno); a
     bundled file that is gone says to reinstall the wheel; a user weight at an explicit path
     says to fix that path rather than where the default search would look."""
-    import adapt.weights as weights
+    import adapt.core.weights as weights
+    from adapt.core.weights import WeightsNotFound, bundled_weight, find_user_weight
     from adapt.features import get_extractor
     from adapt.models import get_matcher
-    from adapt.weights import WeightsNotFound, bundled_weight, find_user_weight
 
     nope = tmp_path / "nope.pth"
     for name in ("aliked", "disk"):

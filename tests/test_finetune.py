@@ -13,7 +13,7 @@ import torch
 from safetensors.torch import load_file
 
 from adapt.cli import main
-from adapt.finetuning import FinetuneJob
+from adapt.jobs.finetune import FinetuneJob
 from synth.dataset import PairDataset, read_image
 
 TINY = [
@@ -26,7 +26,7 @@ TINY = [
 
 
 def tiny_conf(tmp: Path) -> dict:
-    from adapt.recipe import build_config
+    from adapt.jobs.recipe import build_config
 
     conf = build_config("quick", TINY + [f"data.cache_dir={tmp / 'cache'}"])
     return conf
@@ -117,10 +117,10 @@ def test_match_command_draws_matches(finished, tmp_path, capsys):
     n = int(printed.group(1))
     # The checkpoint run the way `adapt eval` runs it (its own feature cache and loader) on the
     # same pair: the command must print and draw exactly these matches.
-    from adapt.data import MatchingPairs, collate
     from adapt.evaluation.pose import PoseEstimator
-    from adapt.evaluation.run import build_eval_config, load_eval_model
-    from adapt.viz import epipolar_inliers, match_canvas, pose_title, with_title_band
+    from adapt.evaluation.viz import epipolar_inliers, match_canvas, pose_title, with_title_band
+    from adapt.jobs.evaluate import build_eval_config, load_eval_model
+    from adapt.pairs.rendered import MatchingPairs, collate
 
     conf = build_eval_config(None, [f"data.cache_dir={tmp_path / 'cache'}", "eval.device=cpu"])
     model = load_eval_model(str(tmp / "ckpt"), conf)
@@ -204,8 +204,8 @@ def test_base_trained_on_other_features(meshes, tmp_path, capsys):
 def test_explicit_objects_obey_exclude_ids_and_category():
     """Drawn objects skip data.exclude_ids (often the test objects) and other categories;
     explicit train_ids / val_ids may not slip past either."""
-    from adapt.finetuning import FinetuneError, select_instances
-    from adapt.recipe import DATA_DEFAULTS
+    from adapt.jobs.finetune import FinetuneError, select_instances
+    from adapt.jobs.recipe import DATA_DEFAULTS
     from synth.meshes import MeshRecord
 
     records = [MeshRecord(f"m{i}", "Shoe" if i % 2 else "Mug", Path(f"m{i}.obj"), None, "obj")
@@ -241,7 +241,7 @@ def test_resuming_a_finished_run_says_there_is_nothing_to_train(finished, meshes
 
 
 def test_matcher_retargets_the_recipe_file_and_keeps_command_line_overrides(tmp_path, caplog):
-    from adapt.recipe import build_config
+    from adapt.jobs.recipe import build_config
     from synth.config import resolve_recipe
 
     late = tmp_path / "late.yaml"
@@ -252,7 +252,7 @@ def test_matcher_retargets_the_recipe_file_and_keeps_command_line_overrides(tmp_
     assert own["matcher"]["name"] == "lightglue" and own["train"]["train_params"] == [
         "transformers.8"
     ]
-    with caplog.at_level("WARNING", logger="adapt.recipe"):
+    with caplog.at_level("WARNING", logger="adapt.jobs.recipe"):
         other = build_config(str(late), matcher="omniglue")
     # the recipe's matcher options and layer names are LightGlue's: neither carries over
     assert other["matcher"] == {"name": "omniglue"} and other["train"]["train_params"] == "all"
@@ -270,7 +270,7 @@ def test_matcher_retargets_the_recipe_file_and_keeps_command_line_overrides(tmp_
 def test_finetune_command_keeps_an_explicit_train_params_for_another_matcher(
     meshes, tmp_path, capsys, monkeypatch
 ):
-    import adapt.finetuning
+    import adapt.jobs.finetune
 
     seen = {}
 
@@ -278,7 +278,7 @@ def test_finetune_command_keeps_an_explicit_train_params_for_another_matcher(
         seen.update(conf)
         return {"steps_this_run": 0, "steps": 4, "seconds": 0.0, "best": {}}
 
-    monkeypatch.setattr(adapt.finetuning, "run_finetune", fake_run)
+    monkeypatch.setattr(adapt.jobs.finetune, "run_finetune", fake_run)
     rc = main(["finetune", "--quiet", "--meshes", str(meshes), "--out", str(tmp_path / "o"),
                "--matcher", "superglue", "train.train_params=[layers.5,head]"])  # fmt: skip
     assert rc == 0 and seen["matcher"]["name"] == "superglue"
@@ -287,7 +287,7 @@ def test_finetune_command_keeps_an_explicit_train_params_for_another_matcher(
 
 @pytest.mark.parametrize("name", ["omniglue", "superglue"])
 def test_shipped_bases_are_the_default(meshes, tmp_path, name):
-    from adapt.checkpoints import BASE_DIR
+    from adapt.training.checkpoint_folder import BASE_DIR
 
     if not (BASE_DIR / name / "best.safetensors").is_file():
         pytest.skip(f"no shipped base for {name} in {BASE_DIR}")
@@ -311,7 +311,7 @@ def test_operating_point_is_chosen_on_validation_and_used_by_eval(finished):
         rule_text,
     )
     from adapt.evaluation.pose import PoseEstimator
-    from adapt.evaluation.run import load_eval_model, model_protocol
+    from adapt.jobs.evaluate import load_eval_model, model_protocol
 
     tmp, job, summary, _, _ = finished
     ckpt = tmp / "ckpt"
@@ -428,7 +428,7 @@ def test_each_checkpoint_is_validated_at_its_own_operating_point(finished, meshe
 
 
 def test_focus_counts_repeat_the_pairs_the_base_gets_wrong_in_the_focused_subsets():
-    from adapt.finetuning import focus_counts
+    from adapt.jobs.finetune import focus_counts
 
     rows = [
         {"subset": "easy", "rot_err": 3.0},
@@ -460,7 +460,7 @@ def test_focus_trains_on_the_base_failures_more_often_and_caches_the_base_outcom
     """data.focus: the base is scored once on the training pairs; the pairs it gets wrong
     (here every pair off by more than 1e-6 deg, so the focus is not empty) are sampled factor
     times per epoch; the card says how many; a second job reads the outcome from the cache."""
-    import adapt.finetuning as ft
+    import adapt.jobs.finetune as ft
 
     conf = tiny_conf(tmp_path)
     conf["data"]["pairs"] = {"easy": 2, "hard": 1}
@@ -574,3 +574,30 @@ def test_before_after_compares_the_fine_tune_with_its_base_on_objects_it_never_s
     assert "| fine-tuned |" in (out / "compare.md").read_text()
     last = printed.strip().splitlines()[-1]
     assert last.startswith(("fine-tuning gained", "fine-tuning LOST", "no gain could be shown"))
+
+
+def test_before_after_verdict_says_which_gain_is_shown():
+    """Pose accuracy decides; where it resolves nothing, a resolved precision gain is named as
+    such, and neither resolved reads 'no gain could be shown'."""
+    from adapt.studies.before_after import verdict
+    from adapt.studies.compare import precision_gain
+
+    def pairs(correct):  # two objects, two pairs each, 10 predicted matches per pair
+        return [{"mesh_id": f"o{i // 2}", "pair_id": f"o{i // 2}/{i}", "n_predicted": 10,
+                 "n_correct": c} for i, c in enumerate(correct)]  # fmt: skip
+
+    prec = precision_gain(pairs([5, 5, 6, 6]), pairs([8, 8, 8, 9]))
+    assert prec["gain"] == pytest.approx(27.5) and prec["better"] == 2
+    assert prec["se"] == pytest.approx(2.5)  # object diffs 30 and 25 points
+    row = {"mean_gain": 1.0, "object_se": 4.0, "n": 4, "objects": 2, "precision_gain": prec}
+    text, shown = verdict(row)
+    assert shown and text.startswith("fine-tuning gained match precision +27.5 +- 2.5")
+    assert "pose accuracy +1.0 +- 4.0" in text
+    weak = {**row, "precision_gain": {**prec, "gain": 4.0}}
+    text, shown = verdict(weak)
+    assert not shown and text.startswith("no gain could be shown") and "+4.0 +- 2.5" in text
+    text, shown = verdict({**row, "mean_gain": 9.0})
+    assert shown and text.startswith("fine-tuning gained +9.0 +- 4.0 points of mean rot acc")
+    text, shown = verdict({**row, "mean_gain": -9.0})
+    assert not shown and text.startswith("fine-tuning LOST")
+    assert precision_gain([{"pair_id": "p", "n_predicted": 3}], [])["gain"] is None  # photos

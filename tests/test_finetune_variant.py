@@ -19,8 +19,8 @@ from finetune_variant import (  # noqa: E402
     variant_conf,
 )
 
-from adapt.evaluation.run import build_eval_config  # noqa: E402
-from adapt.recipe import build_config  # noqa: E402
+from adapt.jobs.evaluate import build_eval_config  # noqa: E402
+from adapt.jobs.recipe import build_config  # noqa: E402
 from synth.config import ConfigError  # noqa: E402
 
 
@@ -112,7 +112,7 @@ def test_scores_are_cached_per_model_and_grid(tmp_path):
 def test_a_sweep_fine_tune_is_rebuilt_from_its_results_json(demo_meshes):
     """--original: the config the sweep gave a fine-tune, from results.json alone; a split that
     does not come out the same here, a bad spec or a fine-tune the sweep lacks stop it."""
-    from adapt.sweep import plan_sweep
+    from adapt.studies.sweep import plan_sweep
 
     conf = build_eval_config(
         "quick", ["sweep.instances=[0,1]", "data.val_instances=1", "sweep.matchers=[lightglue]"]
@@ -168,7 +168,7 @@ def test_a_variant_starts_where_its_original_did(tmp_path):
     sweep.bases) is kept, the shipped bases and LightGlue's bundled weights are None."""
     from finetune_variant import run_base_of
 
-    from adapt.checkpoints import BASE_DIR
+    from adapt.training.checkpoint_folder import BASE_DIR
 
     given = tmp_path / "og" / "best.safetensors"
     assert run_base_of({"base": {"kind": "checkpoint", "path": str(given)}}) == given

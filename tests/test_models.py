@@ -12,11 +12,11 @@ import pytest
 import torch
 from synthetic_pairs import collate, homography_pair
 
+from adapt.core.weights import bundled_weight
 from adapt.models import MATCHERS, get_matcher
 from adapt.models import attention as attn
 from adapt.models.base import NEG, SIZE_PRESETS
 from adapt.models.lightglue import load_lightglue_weights, map_lightglue_state_dict
-from adapt.weights import bundled_weight
 from synth.config import ConfigError
 
 TINY = {"size": "cpu-small", "dim": 64, "n_layers": 2, "sinkhorn_iters": 50}
@@ -488,7 +488,7 @@ def test_set_filter_threshold_moves_the_operating_point(name):
 
 
 def test_the_card_says_scratch_for_an_unpretrained_lightglue():
-    from adapt.checkpoints import load_base
+    from adapt.training.checkpoint_folder import load_base
 
     assert load_base(get_matcher("lightglue", {"pretrained": False}), "lightglue", None) == {
         "kind": "scratch"

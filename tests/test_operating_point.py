@@ -1,5 +1,6 @@
 """The operating-point rule (adapt.evaluation.operating_point), the grid scorer of
-bench/checkpoint_scores.py and the names of what a model is (adapt.checkpoints.model_origin)."""
+bench/checkpoint_scores.py and the names of what a model is
+(adapt.training.checkpoint_folder.model_origin)."""
 
 import json
 import sys
@@ -79,7 +80,7 @@ def test_the_grid_is_increasing():
 
 
 def test_threshold_pairs_default_to_the_validation_pairs_and_name_known_baselines():
-    from adapt.recipe import build_config, threshold_pairs
+    from adapt.jobs.recipe import build_config, threshold_pairs
     from synth.config import ConfigError
 
     conf = build_config("quick", [])
@@ -239,7 +240,12 @@ def test_reused_scores_take_the_steps_scored_from_the_same_weights_file(tmp_path
 
 def test_model_origin_names_guidance_features_and_initialisation():
     """What a table row or listing says a model is (the offline bases have no DINOv2)."""
-    from adapt.checkpoints import BASE_DIR, checkpoint_card, model_origin, model_title
+    from adapt.training.checkpoint_folder import (
+        BASE_DIR,
+        checkpoint_card,
+        model_origin,
+        model_title,
+    )
 
     card = checkpoint_card(BASE_DIR / "omniglue")
     origin = model_origin(card, "omniglue", card["features"], card["guidance"])
@@ -256,3 +262,16 @@ def test_model_origin_names_guidance_features_and_initialisation():
         "init": "fine-tuned from omniglue"}  # fmt: skip
     bundled = model_origin(None, "lightglue", {"extractor": {"model": "aliked-n16"}}, "none")
     assert bundled["init"] == "LightGlue's bundled weights"
+
+
+def test_adapt_weights_says_what_each_matcher_is(capsys):
+    """The listing names guidance, features and initialisation beside each matcher's file."""
+    from adapt.cli import main
+    from adapt.training.checkpoint_folder import BASE_DIR, card_title, checkpoint_card
+
+    assert main(["weights"]) == 0
+    out = capsys.readouterr().out
+    title = card_title(checkpoint_card(BASE_DIR / "superglue"))
+    assert title.startswith("SuperGlue (no DINOv2, ALIKED-n16, pretrained from LightGlue-ALIKED")
+    assert f"= {title}" in out
+    assert "= LightGlue (no DINOv2, ALIKED, bundled weights)" in out

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from adapt.data import FrozenFeatures, MatchingPairs, collate
 from adapt.models import get_matcher
+from adapt.pairs.rendered import FrozenFeatures, MatchingPairs, collate
 from synth.dataset import PairDataset
 from synth.pipeline import run_render
 

@@ -217,7 +217,7 @@ def test_a_folder_with_gltf_objects_records_how_gltf_is_loaded(meshes, tmp_path)
     told apart from those made before (their identity says so); other folders are unchanged."""
     import trimesh
 
-    from adapt.data import render_dir
+    from adapt.pairs.rendered import render_dir
     from synth.pipeline import GLTF_LOADER, normalise_render_conf, render_identity
 
     conf = normalise_render_conf(SMALL)

@@ -12,9 +12,8 @@ import pytest
 import torch
 from photos import noise_photo
 
-from adapt.checkpoints import BASE_DIR, build_matcher, checkpoint_card, load_base
 from adapt.cli import main
-from adapt.homography import (
+from adapt.pairs.homography import (
     HOMOGRAPHY_DEFAULTS,
     HomographyLabeler,
     HomographyPairs,
@@ -26,6 +25,7 @@ from adapt.homography import (
     warp_points_h,
 )
 from adapt.training import load_checkpoint
+from adapt.training.checkpoint_folder import BASE_DIR, build_matcher, checkpoint_card, load_base
 from synth.config import merge
 from synth.gt import (
     IGNORED,
@@ -321,8 +321,8 @@ def _plane_views(K, R, t, n, d, size):
 
 
 def test_megadepth_fake_scene(tmp_path):
-    from adapt.data import FrozenFeatures
-    from adapt.megadepth import MEGADEPTH_DEFAULTS, MegaDepthPairs, scene_split
+    from adapt.pairs.megadepth import MEGADEPTH_DEFAULTS, MegaDepthPairs, scene_split
+    from adapt.pairs.rendered import FrozenFeatures
 
     try:
         import h5py
@@ -402,7 +402,7 @@ def test_megadepth_fake_scene(tmp_path):
 
 
 def test_trained_on_names_every_stage():
-    from adapt.pretrain import trained_on
+    from adapt.jobs.pretrain import trained_on
 
     staged = {"stages": [{"source": "homography", "preset": "sh100"}, {"source": "scenes"}]}
     assert trained_on(staged) == "sh100, then scenes"
@@ -417,7 +417,7 @@ def test_export_of_a_validated_step_kept_by_keep_validated(tmp_path):
     measure than its validation chose one), float16, with that step in the card."""
     from safetensors.torch import load_file, save_file
 
-    from adapt.pretrain import export_checkpoint
+    from adapt.jobs.pretrain import export_checkpoint
 
     run = tmp_path / "run"
     (run / "checkpoints").mkdir(parents=True)

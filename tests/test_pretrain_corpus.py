@@ -15,9 +15,9 @@ from kornia.feature.lightglue import LightGlue as KorniaLightGlue
 from photos import noise_photo
 
 from adapt.cli import main
-from adapt.homography import ImageSource
 from adapt.models import get_matcher
 from adapt.models.warm_start import lightglue_state, split_wqkv, warm_start_from_lightglue
+from adapt.pairs.homography import ImageSource
 from synth.meshes import load_mesh, scan_meshes
 from synth.photos import DEBIAN_PHOTO_PACKAGES, DEBIAN_PHOTOS, debian_photos
 from synth.procedural import photo_texture, scene_mesh, write_scene_meshes
@@ -166,7 +166,7 @@ def test_homography_pairs_keep_their_identity_when_counts_change(photo_dir):
     """A pair is (image, k): more pairs per image, or fewer images, keep the pairs both have
     (before, item i of a split drew from the global index, so changing pairs_per_image moved
     every pair and threw away the feature cache)."""
-    from adapt.homography import HOMOGRAPHY_DEFAULTS, HomographyPairs, check_homography_conf
+    from adapt.pairs.homography import HOMOGRAPHY_DEFAULTS, HomographyPairs, check_homography_conf
 
     src = ImageSource(photo_dir)
     conf = check_homography_conf({**HOMOGRAPHY_DEFAULTS, "size": [64, 48]})

@@ -8,9 +8,7 @@ import json
 import pytest
 
 from adapt.cli import main
-from adapt.compare import CompareError, compare_runs, load_runs
-from adapt.evaluation.run import RESULTS_FORMAT as EVAL_FORMAT
-from adapt.protocol import (
+from adapt.core.protocol import (
     Protocol,
     ProtocolMismatch,
     make_protocol,
@@ -18,6 +16,8 @@ from adapt.protocol import (
     require_same_protocol,
     scored_pairs_spec,
 )
+from adapt.jobs.evaluate import RESULTS_FORMAT as EVAL_FORMAT
+from adapt.studies.compare import CompareError, compare_runs, load_runs
 
 FEATURES = {"extractor": {"name": "aliked", "model": "aliked-n16", "max_keypoints": 512,
                           "device": "cpu"}, "guidance": {"name": "none"}}  # fmt: skip
@@ -100,7 +100,7 @@ def test_recorded_and_legacy_protocols_are_not_mixed(tmp_path):
 
 
 def test_report_refuses_a_matcher_whose_rows_were_scored_differently():
-    from adapt.report import compute_gains
+    from adapt.studies.report import compute_gains
 
     def model(key, n, protocol):
         rows = [{"subset": "easy", "pair_id": f"a/{i:04d}", "mesh_id": "a", "rot_err": 1.0,

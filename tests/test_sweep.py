@@ -15,8 +15,8 @@ import torch
 from adapt.cli import main
 from adapt.evaluation.evaluate import THRESHOLDS
 from adapt.evaluation.metrics import clustered_difference, paired_difference
-from adapt.evaluation.run import build_eval_config, dump_json, restore_pairs, summarise
-from adapt.sweep import SweepError, split_objects
+from adapt.jobs.evaluate import build_eval_config, dump_json, restore_pairs, summarise
+from adapt.studies.sweep import SweepError, split_objects
 from synth.config import ConfigError
 
 TINY = [
@@ -279,7 +279,7 @@ def test_split_records_disjoint_tuning_objects():
                                             "sweep.tune_instances=4"])  # fmt: skip
         split_objects(ids, too_many, max_instances=10)
     # the fine-tunes never see a tuning object
-    from adapt.sweep import finetune_conf
+    from adapt.studies.sweep import finetune_conf
 
     ft = finetune_conf(conf, "lightglue", 10, s)
     assert set(s.tune) <= set(ft["data"]["exclude_ids"])
@@ -308,8 +308,8 @@ def test_too_many_instances_fail_before_work(swept, tmp_path, capsys):
 
 @pytest.mark.parametrize("same", [True, False])
 def test_bases_run_on_the_recipes_keypoints(same):
-    from adapt.checkpoints import checkpoint_card, default_base
-    from adapt.sweep import finetune_conf
+    from adapt.studies.sweep import finetune_conf
+    from adapt.training.checkpoint_folder import checkpoint_card, default_base
 
     # a keypoint count that no shipped base was pretrained with
     conf = build_eval_config(
@@ -330,7 +330,7 @@ def test_resolution_from_the_measured_paired_se(swept):
     import copy
     import math
 
-    from adapt.report import resolution, table_markdown
+    from adapt.studies.report import resolution, table_markdown
 
     _, out, _ = swept
     results = json.loads((out / "results.json").read_text())
@@ -416,7 +416,7 @@ def _fake_rows(successes: list[bool], subset: str = "easy") -> list[dict]:
 
 
 def test_report_says_which_matcher_adapts_more(swept, tmp_path):
-    from adapt.report import (
+    from adapt.studies.report import (
         _paper_relative,
         adaptation_contrast,
         adaptation_verdict,
@@ -467,7 +467,7 @@ def test_report_says_which_matcher_adapts_more(swept, tmp_path):
 def test_report_shows_the_matches_behind_the_poses(swept):
     """The Matches table, recomputed from the per-pair rows; a made-up fine-tune that adds 2
     correct matches on every other pair changes them by +1 +- the paired SE."""
-    from adapt.report import match_changes, table_markdown
+    from adapt.studies.report import match_changes, table_markdown
 
     _, out, _ = swept
     results = json.loads((out / "results.json").read_text())
@@ -498,7 +498,7 @@ def test_report_shows_the_matches_behind_the_poses(swept):
         fake.append({**template, "key": f"omniglue-n{k}", "matcher": "omniglue", "instances": k,
                      "kind": "zero-shot" if k == 0 else "fine-tuned", "pairs": rows,
                      "summary": summarise(restore_pairs(rows))})  # fmt: skip
-    # as adapt/evaluation/photos.py writes pairs without depth
+    # as adapt/jobs/evaluate_photos.py writes pairs without depth
     unlabelled = [{**r, "n_predicted": 0, "n_correct": 0, "n_gt": 0} for r in fake[1]["pairs"]]
     fake.append({**fake[1], "key": "photos", "pairs": unlabelled})
     results["models"] = fake
@@ -514,7 +514,7 @@ def test_report_shows_the_matches_behind_the_poses(swept):
 
 
 def test_runs_from_before_a_recipe_key_keep_their_identity():
-    from adapt.sweep import finetune_conf, recipe_identity
+    from adapt.studies.sweep import finetune_conf, recipe_identity
 
     conf = build_eval_config("quick", ["eval.val_threshold=model"])
     split = split_objects([f"obj{i:02d}" for i in range(20)], conf)
@@ -527,7 +527,7 @@ def test_runs_from_before_a_recipe_key_keep_their_identity():
 
 
 def test_runs_from_before_data_focus_keep_their_folder_and_a_focus_is_another_fine_tune():
-    from adapt.sweep import finetune_conf, recipe_identity
+    from adapt.studies.sweep import finetune_conf, recipe_identity
 
     conf = build_eval_config("quick", [])
     split = split_objects([f"obj{i:02d}" for i in range(20)], conf)
@@ -545,7 +545,7 @@ def test_the_threshold_rule_is_part_of_a_fine_tune():
     """eval.threshold_se picks each validated checkpoint's score, so the kept ``best``: a run
     at another value is another fine-tune; a card from before the key (one SE) is the run of
     eval.threshold_se=1."""
-    from adapt.sweep import finetune_conf, recipe_identity
+    from adapt.studies.sweep import finetune_conf, recipe_identity
 
     conf = build_eval_config("quick", [])
     assert conf["eval"]["threshold_se"] == 2
@@ -565,7 +565,7 @@ def test_the_exclusion_guard_does_not_split_one_fine_tune_in_two(tmp_path):
     """A sweep of sweep.instances=[0,10] leaves more tuning objects than one up to 30, so the
     fine-tune's exclude_ids differ; with the same training objects it is the same fine-tune,
     and a folder named under the old (guard-dependent) hash is found by its card."""
-    from adapt.sweep import finetune_conf, recipe_identity
+    from adapt.studies.sweep import finetune_conf, recipe_identity
 
     conf = build_eval_config("quick", ["sweep.test_fraction=0.25", "data.val_instances=2"])
     ids = [f"obj{i:02d}" for i in range(20)]
@@ -576,7 +576,7 @@ def test_the_exclusion_guard_does_not_split_one_fine_tune_in_two(tmp_path):
     b["data"]["train_ids"] = b["data"]["train_ids"][::-1]
     assert recipe_identity(a) != recipe_identity(b)
 
-    from adapt.sweep import SweepPlan
+    from adapt.studies.sweep import SweepPlan
 
     plan = SweepPlan(conf, [0, 3], ["lightglue"], [], small, {}, {("lightglue", 3): a})
     legacy = tmp_path / "runs" / "lightglue-n3-0123abcd"
@@ -592,7 +592,7 @@ def test_the_exclusion_guard_does_not_split_one_fine_tune_in_two(tmp_path):
 def _started_fine_tune(tmp_path, matcher):
     """The quick recipe's 3-instance fine-tune of ``matcher`` and a folder that holds a
     started run of it (a checkpoint pointer, no card yet)."""
-    from adapt.sweep import finetune_conf
+    from adapt.studies.sweep import finetune_conf
 
     conf = build_eval_config("quick", [])
     split = split_objects([f"obj{i:02d}" for i in range(20)], conf)
@@ -606,8 +606,8 @@ def _started_fine_tune(tmp_path, matcher):
 def test_a_fine_tune_of_a_replaced_base_is_not_reused(tmp_path):
     """The recipe names its base by matcher; a folder trained from other base weights (a
     shipped base replaced since) must not count as this fine-tune."""
-    from adapt.checkpoints import BASE_DIR
-    from adapt.sweep import base_sha256, run_state
+    from adapt.studies.sweep import base_sha256, run_state
+    from adapt.training.checkpoint_folder import BASE_DIR
 
     if not (BASE_DIR / "superglue" / "best.safetensors").is_file():
         pytest.skip("no shipped superglue base")
@@ -636,7 +636,7 @@ def test_a_threshold_chosen_by_another_rule_or_on_other_pairs_is_re_chosen(tmp_p
     change without retraining), so a card whose threshold was chosen on other pairs or by
     another rule is resumed, which re-chooses it."""
     from adapt.evaluation.operating_point import RULE, rule_text
-    from adapt.sweep import recipe_identity, run_state
+    from adapt.studies.sweep import recipe_identity, run_state
 
     ft, folder = _started_fine_tune(tmp_path, "lightglue")
     (folder / "best.safetensors").write_bytes(b"")
@@ -665,7 +665,7 @@ def test_a_best_picked_by_another_rule_is_picked_again_without_training(tmp_path
     picks again among the kept weights (Trainer._reselect_best). Without kept weights another
     rule is another fine-tune."""
     from adapt.evaluation.operating_point import RULE
-    from adapt.sweep import recipe_identity, run_state
+    from adapt.studies.sweep import recipe_identity, run_state
 
     ft, folder = _started_fine_tune(tmp_path, "lightglue")
     assert ft["train"]["keep_validated"] is True
@@ -696,7 +696,7 @@ def test_a_trained_fine_tune_without_its_threshold_is_resumed(tmp_path):
     validation must not be scored at the recipe's threshold: it is resumed, which only
     chooses the threshold."""
     from adapt.evaluation.operating_point import RULE
-    from adapt.sweep import run_state
+    from adapt.studies.sweep import run_state
 
     ft, folder = _started_fine_tune(tmp_path, "lightglue")
     (folder / "best.safetensors").write_bytes(b"")
@@ -779,7 +779,7 @@ def test_sweeps_run_apart_merge_into_the_same_report(swept, tmp_path, capsys):
     assert sorted(full["viz"]["files"])[-1] in table
 
     # a model evaluated twice with other outcomes, or another recipe, is refused
-    from adapt.report import merge_results
+    from adapt.studies.report import merge_results
 
     other = json.loads(json.dumps(finetuned))
     other["models"][0]["pairs"][0]["rot_err"] += 1.0
@@ -824,7 +824,7 @@ def test_sweeps_run_apart_merge_into_the_same_report(swept, tmp_path, capsys):
 
 def _copy_base(matcher: str, dest: Path, **card_changes) -> Path:
     """A copy of the shipped ``matcher`` base, its card changed by ``card_changes``."""
-    from adapt.checkpoints import BASE_DIR
+    from adapt.training.checkpoint_folder import BASE_DIR
 
     if not (BASE_DIR / matcher / "best.safetensors").is_file():
         pytest.skip(f"no shipped {matcher} base")
@@ -839,7 +839,7 @@ def test_sweep_bases_start_each_matcher_from_the_given_checkpoint(demo_meshes, t
     """sweep.bases names a matcher's base: its fine-tunes start there and are named by its
     sha256 (the shipped bases' names stay as they were), another matcher than the recipe's
     takes its features from that base's card, and a bad entry fails before any rendering."""
-    from adapt.sweep import plan_sweep
+    from adapt.studies.sweep import plan_sweep
 
     common = ["sweep.test_fraction=0.5", "data.val_instances=1", "sweep.instances=[0,1]",
               "sweep.matchers=[omniglue,superglue]", "matcher.name=omniglue"]  # fmt: skip
@@ -853,7 +853,7 @@ def test_sweep_bases_start_each_matcher_from_the_given_checkpoint(demo_meshes, t
                         "sweep.same_keypoints=false"]))  # fmt: skip
     assert shipped.base("omniglue") is None and given.base("omniglue") == og
     assert "base_sha256" not in shipped.run_identity("omniglue", 1)
-    from adapt.weights import sha256_file
+    from adapt.core.weights import sha256_file
 
     assert given.run_identity("omniglue", 1)["base_sha256"] == sha256_file(og / "best.safetensors")
     assert given.run_folder(tmp_path, "omniglue", 1) != shipped.run_folder(tmp_path, "omniglue", 1)
@@ -905,7 +905,7 @@ def test_a_sweep_runs_from_the_given_base(demo_meshes, tmp_path):
     zero, tuned = res["models"][-2:]
     assert zero["key"] == "omniglue-n0" and str(og) in json.dumps(zero["model"])
     card = json.loads((tmp_path / "out" / tuned["finetune"]["folder"] / "card.json").read_text())
-    from adapt.weights import sha256_file
+    from adapt.core.weights import sha256_file
 
     assert card["base"]["sha256"] == sha256_file(og / "best.safetensors")
 

@@ -11,7 +11,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from sweep_halves import halves_table, main, pair_index  # noqa: E402
 
-from adapt.protocol import ProtocolMismatch  # noqa: E402
+from adapt.core.protocol import ProtocolMismatch  # noqa: E402
 
 
 def _rows(errors: dict[tuple[str, int], float | None], subset: str = "easy") -> list[dict]:

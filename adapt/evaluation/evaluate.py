@@ -1,7 +1,7 @@
 """Evaluate a matcher on rendered pairs: matches -> relative pose -> the GSO-table metrics.
 
 ``evaluate_pairs`` scores any matching function (a learned matcher, or mutual nearest
-neighbours for the baseline rows) on a :class:`adapt.data.MatchingPairs` set. Given cached
+neighbours for the baseline rows) on a :class:`adapt.pairs.rendered.MatchingPairs` set. Given cached
 features and the fixed RANSAC seed, the numbers are deterministic.
 """
 
@@ -155,7 +155,7 @@ def evaluate_pairs(
     progress: bool = True,
     desc: str = "eval",
 ) -> EvalResult:
-    """Match every pair of ``pairs`` (a :class:`adapt.data.MatchingPairs`) and score it.
+    """Match every pair of ``pairs`` (a :class:`adapt.pairs.rendered.MatchingPairs`) and score it.
 
     Per pair: rotation error (deg, the paper's metric), translation-direction and max error,
     match precision/recall against the depth GT labels, number of matches and RANSAC inliers,
@@ -164,7 +164,7 @@ def evaluate_pairs(
     """
     from tqdm.auto import tqdm
 
-    from adapt.data import collate
+    from adapt.pairs.rendered import collate
 
     estimator = estimator or PoseEstimator()
     result = EvalResult(estimator=estimator.backend_name)

@@ -99,7 +99,7 @@ def lowest_within_se(hits: np.ndarray, n_se: float = DEFAULT_SE) -> int:
 
 def _scored_matches(model: torch.nn.Module, pairs: Any, device: torch.device) -> list[tuple]:
     """Per pair: (matches0, matching_scores0) at threshold 0, as numpy arrays."""
-    from adapt.data import collate
+    from adapt.pairs.rendered import collate
 
     old = float(model.conf["filter_threshold"])
     model.set_filter_threshold(0.0)
@@ -134,7 +134,7 @@ def grid_results(
 
     Args:
         model: a learned matcher with ``set_filter_threshold`` and ``matching_scores0`` output.
-        pairs: :class:`adapt.data.MatchingPairs`, in their render order.
+        pairs: :class:`adapt.pairs.rendered.MatchingPairs`, in their render order.
         device: where the model runs.
         estimator: the pose estimator of the evaluation.
         grid: thresholds to try.
@@ -167,7 +167,8 @@ def choose_match_threshold(
 
     Args:
         model: a learned matcher with ``set_filter_threshold`` and ``matching_scores0`` output.
-        pairs: validation pairs (:class:`adapt.data.MatchingPairs`), in their render order.
+        pairs: validation pairs (:class:`adapt.pairs.rendered.MatchingPairs`), in their render
+            order.
         device: where the model runs.
         estimator: the pose estimator of the evaluation.
         grid: thresholds to try.

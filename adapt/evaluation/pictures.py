@@ -21,10 +21,10 @@ def draw_rendered_pairs(
     model: Any, datasets: Sequence[Any], conf: dict[str, Any], out: str | Path, per_subset: int
 ) -> list[Path]:
     """Draw the first ``per_subset`` pairs of each subset of ``datasets`` (rendered test sets)
-    matched by ``model`` (:class:`adapt.evaluation.run.EvalModel`) to
+    matched by ``model`` (:class:`adapt.jobs.evaluate.EvalModel`) to
     ``out/<subset>_<k>.png``; returns the files."""
-    from adapt.data import MatchingPairs, collate
-    from adapt.viz import draw_pose_matches
+    from adapt.evaluation.viz import draw_pose_matches
+    from adapt.pairs.rendered import MatchingPairs, collate
     from synth.gt import KeypointLabeler
 
     pairs = MatchingPairs(list(datasets), model.features, KeypointLabeler(conf["labels"]))

@@ -10,7 +10,7 @@ from torch import Tensor
 
 from synth.config import ConfigError
 
-from ..weights import bundled_weight, configured_weight, load_state_dict_file
+from ..core.weights import bundled_weight, configured_weight, load_state_dict_file
 from .base import LocalFeatures, as_rgb, load_strict, to_fixed_size
 
 #: model name -> descriptor dimension (kornia's ``_ALIKED_CFGS`` ``dim``)

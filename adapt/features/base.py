@@ -27,7 +27,7 @@ from torch import Tensor, nn
 
 from synth.config import ConfigError, merge
 
-from ..weights import sha256_file
+from ..core.weights import sha256_file
 
 #: Bump when a change in this package changes what an extractor returns for the same weights,
 #: so that feature caches written before the change are not reused.

@@ -24,7 +24,7 @@ from torch import Tensor, nn
 
 from synth.config import ConfigError, merge
 
-from ..weights import (
+from ..core.weights import (
     DINOV2_FILES,
     WeightsNotFound,
     dinov2_how_to_get,
@@ -224,7 +224,7 @@ def find_dinov2_weights(model: str, explicit: str | None = None, download: bool 
     """Locate ``dinov2_<model>_pretrain.pth``.
 
     Order: ``explicit`` path (only that one when given); the torch hub checkpoint folder
-    (:func:`adapt.weights.hub_checkpoint_dir`); a download of the official URL into that folder
+    (:func:`adapt.core.weights.hub_checkpoint_dir`); a download of the official URL into that folder
     when ``download`` is set and the host answers within 3 s.
 
     Raises:

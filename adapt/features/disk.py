@@ -9,7 +9,7 @@ import kornia.feature as KF
 import torch
 from torch import Tensor
 
-from ..weights import bundled_weight, configured_weight, load_state_dict_file
+from ..core.weights import bundled_weight, configured_weight, load_state_dict_file
 from .base import LocalFeatures, as_rgb, load_strict, to_fixed_size
 
 

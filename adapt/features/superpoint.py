@@ -1,7 +1,7 @@
 """SuperPoint (MagicLeap release architecture and weight layout), implemented here.
 
-The weights ``superpoint_v1.pth`` cannot be shipped; see :data:`adapt.weights.SUPERPOINT_HOW_TO_GET`
-for where to get them and where to put them.
+The weights ``superpoint_v1.pth`` cannot be shipped; see
+:data:`adapt.core.weights.SUPERPOINT_HOW_TO_GET` for where to get them and where to put them.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from torch import Tensor, nn
 
 from synth.config import ConfigError
 
-from ..weights import (
+from ..core.weights import (
     SUPERPOINT_FILE,
     SUPERPOINT_HOW_TO_GET,
     find_user_weight,

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from kornia.feature.lightglue import CrossBlock, MatchAssignment
 from torch import Tensor
 
+from adapt.core.weights import bundled_weight, configured_weight
 from adapt.models.attention import (
     Selection,
     attend,
@@ -37,7 +38,6 @@ from adapt.models.attention import (
 )
 from adapt.models.base import NEG, BaseMatcher, check_choice, match_outputs, normalize_keypoints
 from adapt.models.losses import deep_supervision_loss, nll_loss
-from adapt.weights import bundled_weight, configured_weight
 from synth.config import ConfigError
 
 #: Local features with bundled LightGlue weights: descriptor width and weight file.
@@ -173,7 +173,7 @@ class LightGlue(BaseMatcher):
             )
             load_lightglue_weights(self.net, path)
         # The matching loss never reaches the early-exit heads (training runs every layer), and
-        # DDP fails on trainable parameters without a gradient; adapt.confidence trains them.
+        # DDP fails on trainable parameters without a gradient; adapt.jobs.confidence trains them.
         self.net.token_confidence.requires_grad_(False)
 
     def train(self, mode: bool = True) -> LightGlue:
@@ -342,7 +342,7 @@ class LightGlue(BaseMatcher):
             d0, d1 = self._cross(layer.cross_attn, d0, d1, mask0, mask1, sel)
             if self.training or i == len(net.transformers) - 1:
                 layers.append(self._assign(net.log_assignment[i], d0, d1, mask0, mask1))
-            if self.training:  # the confidence heads' inputs (adapt.confidence)
+            if self.training:  # the confidence heads' inputs (adapt.jobs.confidence)
                 descriptors.append((d0, d1))
         pred = match_outputs(layers[-1], self.conf["filter_threshold"], mask0, mask1)
         if self.training:

@@ -29,8 +29,8 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from adapt.core.weights import bundled_weight
 from adapt.models.lightglue import FEATURES, map_lightglue_state_dict
-from adapt.weights import bundled_weight
 from synth.config import ConfigError
 
 

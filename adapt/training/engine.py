@@ -46,7 +46,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
-from adapt.device import resolve_device
+from adapt.core.device import resolve_device
 from synth.config import Check, ConfigError, merge
 
 from . import checkpoint as ckpt

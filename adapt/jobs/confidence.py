@@ -3,7 +3,7 @@
 LightGlue stops early (``depth_confidence``) and prunes points (``width_confidence``) by asking
 ``token_confidence[i]`` whether each keypoint's layer-``i`` prediction already equals the final
 one. Fine-tuning changes the layers but never trains those heads, so their answers are stale
-(:func:`adapt.export.lightglue_run_settings` then turns early exit and pruning off). This
+(:func:`adapt.jobs.export.lightglue_run_settings` then turns early exit and pruning off). This
 retrains only the heads, with LightGlue's recipe (glue-factory ``TokenConfidence.loss``): a
 binary cross-entropy on "the argmax of layer ``i``'s assignment row (column) equals the final
 layer's", on detached descriptors, for layers ``0 .. n-2``, over real (unpadded) keypoints.
@@ -93,12 +93,12 @@ def train_confidence(
     """
     from tqdm.auto import tqdm
 
-    from adapt.checkpoints import build_matcher, checkpoint_card, checkpoint_weights
-    from adapt.data import collate
-    from adapt.finetuning import FinetuneJob
+    from adapt.core.weights import sha256_file
+    from adapt.jobs.finetune import FinetuneJob
+    from adapt.pairs.rendered import collate
     from adapt.training.checkpoint import load_weights, save_weights, write_card
+    from adapt.training.checkpoint_folder import build_matcher, checkpoint_card, checkpoint_weights
     from adapt.training.lock import run_lock
-    from adapt.weights import sha256_file
     from synth.config import merge
     from synth.outputs import check_output_dir
 
@@ -170,7 +170,7 @@ def train_confidence(
 def head_accuracy(model: Any, pairs: Any) -> float:
     """Fraction (%) of real keypoints, over all layers 0..n-2 and ``pairs``, where the head's
     answer (confidence > 0.5) is right about "same prediction as the final layer"."""
-    from adapt.data import collate
+    from adapt.pairs.rendered import collate
 
     was_training = model.training
     model.train()

@@ -23,16 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from adapt.checkpoints import (
-    CheckpointMismatch,
-    card_core,
-    checkpoint_card,
-    checkpoint_weights,
-    default_base,
-    load_base,
-)
-from adapt.data import FrozenFeatures, MatchingPairs, collate, render_sets
-from adapt.device import resolve_device
+from adapt.core.device import resolve_device
+from adapt.core.protocol import Protocol, make_protocol, scored_pairs_spec
 from adapt.evaluation.evaluate import EvalResult, evaluate_pairs, matcher_fn
 from adapt.evaluation.operating_point import (
     DEFAULT_SE,
@@ -40,11 +32,8 @@ from adapt.evaluation.operating_point import (
     choose_match_threshold,
     rule_text,
 )
-from adapt.evaluation.photo_pairs import photo_set_spec
 from adapt.evaluation.pose import PoseEstimator
-from adapt.models import MATCHERS, get_matcher
-from adapt.protocol import Protocol, make_protocol, scored_pairs_spec
-from adapt.recipe import (
+from adapt.jobs.recipe import (
     RUN_IRRELEVANT,
     VAL_SEED_OFFSET,
     VAL_THRESHOLD,
@@ -54,8 +43,19 @@ from adapt.recipe import (
     recipe_schema,
     threshold_pairs,
 )
+from adapt.models import MATCHERS, get_matcher
+from adapt.pairs.photos import photo_set_spec
+from adapt.pairs.rendered import FrozenFeatures, MatchingPairs, collate, render_sets
 from adapt.training import Trainer, load_weights, lr_groups, read_card, select_trainable
 from adapt.training.checkpoint import atomic_write_text, write_card
+from adapt.training.checkpoint_folder import (
+    CheckpointMismatch,
+    card_core,
+    checkpoint_card,
+    checkpoint_weights,
+    default_base,
+    load_base,
+)
 from adapt.training.engine import SELECTION_KEYS
 from adapt.training.lock import run_lock
 from synth.config import ConfigError, check_values, merge
@@ -225,8 +225,8 @@ def photo_model_hashes(photos: str | Path) -> dict[str, str]:
     Raises:
         FinetuneError: no such folder or no model in it, with what to pass instead.
     """
-    from adapt.colmap import ColmapError
-    from adapt.evaluation.photo_pairs import PhotoPairs
+    from adapt.pairs.colmap import ColmapError
+    from adapt.pairs.photos import PhotoPairs
 
     if not Path(photos).is_dir():
         raise FinetuneError(
@@ -240,13 +240,13 @@ def photo_model_hashes(photos: str | Path) -> dict[str, str]:
 
 
 def photo_validation_pairs(conf: Mapping[str, Any], features: FrozenFeatures) -> Any:
-    """The :class:`adapt.evaluation.photos.PhotoPairs` of ``data.val_photos``: per object and
+    """The :class:`adapt.jobs.evaluate_photos.PhotoPairs` of ``data.val_photos``: per object and
     baseline of ``data.val_photo_pairs`` up to that many pairs, drawn by ``photos.seed``.
 
     Raises:
         FinetuneError: no photo pair of any object lies in those baselines.
     """
-    from adapt.evaluation.photo_pairs import PhotoPairs
+    from adapt.pairs.photos import PhotoPairs
 
     data = conf["data"]
     wanted = {k: int(v) for k, v in data["val_photo_pairs"].items() if int(v) > 0}
@@ -584,7 +584,7 @@ class FinetuneJob:
         return sorted(r.mesh_id for r in self.val_objs)
 
     def validation_protocol(self) -> Protocol:
-        """The protocol (:mod:`adapt.protocol`) of the validation that picks ``best``."""
+        """The protocol (:mod:`adapt.core.protocol`) of the validation that picks ``best``."""
         conf = self.conf
         pose = conf["eval"]["pose"]
         if self.val_photos is not None:
@@ -703,7 +703,7 @@ def finetune(
         recipe: recipe name or path (the CLI's default, ``quick``); matcher: retarget the
             recipe to another matcher (``--matcher``); base: checkpoint to start from.
         **overrides: recipe keys, as sections (``data={"instances": 10}``) or dotted keys
-            (``**{"data.instances": 10}``), as :func:`adapt.recipe.config_with` reads them.
+            (``**{"data.instances": 10}``), as :func:`adapt.jobs.recipe.config_with` reads them.
     """
     conf = config_with(recipe, overrides, matcher=matcher)
     return run_finetune(meshes, conf, out, base=base, resume=resume, progress=progress)

@@ -32,14 +32,14 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from adapt.checkpoints import (
+from adapt.core.weights import sha256_file
+from adapt.training.checkpoint import load_weights, save_weights
+from adapt.training.checkpoint_folder import (
     apply_operating_point,
     build_matcher,
     checkpoint_card,
     checkpoint_weights,
 )
-from adapt.training.checkpoint import load_weights, save_weights
-from adapt.weights import sha256_file
 
 EXPORT_FORMATS = ("kornia", "lightglue", "safetensors")
 
@@ -110,7 +110,7 @@ def lightglue_run_settings(
 ) -> tuple[dict[str, Any], str]:
     """The settings an exported LightGlue must run with, and why (see the module docstring).
 
-    Heads trained for these layers (``card["confidence_heads"]``, :mod:`adapt.confidence`) keep
+    Heads trained for these layers (``card["confidence_heads"]``, :mod:`adapt.jobs.confidence`) keep
     the model's settings. Otherwise the weights that feed the confidence heads are compared with
     the pretrained weights the model config names (``weights``, else the bundled file of its
     ``features``); any difference means the heads are stale and both early exit and pruning are

@@ -1,5 +1,5 @@
 """Posed photos as matcher inputs: COLMAP text models (one object each) into pairs drawn by
-relative rotation, with the item layout of :class:`adapt.data.MatchingPairs`, so that
+relative rotation, with the item layout of :class:`adapt.pairs.rendered.MatchingPairs`, so that
 evaluation, validation during fine-tuning and the operating-point rule run on photos as on
 renders (``adapt eval --photos``, ``adapt finetune --val-photos``, ``adapt sweep --photos``).
 
@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from adapt.colmap import ColmapError
 from adapt.evaluation.evaluate import subset_name
+from adapt.pairs.colmap import ColmapError
 
 
 class PhotoViews:
@@ -32,8 +32,8 @@ class PhotoViews:
     def __getitem__(self, i: int) -> dict[str, Any]:
         """View ``i``: ``image`` (H x W x 3 uint8), ``K`` (3 x 3) and ``feats``."""
         if i not in self._views:
-            from adapt.colmap import undistort
-            from adapt.megadepth import resize_view
+            from adapt.pairs.colmap import undistort
+            from adapt.pairs.megadepth import resize_view
             from synth.dataset import read_image
 
             im = self.model.images[i]
@@ -78,18 +78,18 @@ class PhotoPairRecord:
 class PhotoPairs:
     """Pairs of posed photos (COLMAP text models, one object each) as matcher inputs.
 
-    The same item layout as :class:`adapt.data.MatchingPairs` (``keypoints0/1``,
+    The same item layout as :class:`adapt.pairs.rendered.MatchingPairs` (``keypoints0/1``,
     ``descriptors0/1``, ..., ``K0/1``, ``T_1_0``, ``index``), so evaluation, validation during
     fine-tuning and the operating-point rule run on photos unchanged. Photos have no depth:
     ``gt_matches0/1`` are all -2 (ignored), so match precision and recall are undefined and
     only pose accuracy is scored.
 
     Per object and subset, up to ``pairs`` pairs whose relative rotation lies in the subset's
-    range are drawn (:func:`adapt.colmap.pick_pairs`, seeded by ``seed``, the object and the
+    range are drawn (:func:`adapt.pairs.colmap.pick_pairs`, seeded by ``seed``, the object and the
     subset), so the same settings give the same pairs.
 
     Args:
-        photos: a folder of COLMAP text models (:func:`adapt.colmap.find_models`).
+        photos: a folder of COLMAP text models (:func:`adapt.pairs.colmap.find_models`).
         features: the frozen local features (and guidance) the matcher runs on.
         subsets: baseline specs (``easy``, ``hard``, ``"20,40"``), as ``eval.baselines``.
         pairs: pairs per object and subset: one number, or ``{subset name: number}``.
@@ -106,7 +106,7 @@ class PhotoPairs:
         max_size: int | None = 1024,
         seed: int = 0,
     ) -> None:
-        from adapt.colmap import find_models, pick_pairs, read_model, relative_pose
+        from adapt.pairs.colmap import find_models, pick_pairs, read_model, relative_pose
         from synth.cameras import parse_baseline
         from synth.pipeline import pair_seed
 
@@ -156,7 +156,7 @@ class PhotoPairs:
     @staticmethod
     def hashes_of(photos: str | Path) -> dict[str, str]:
         """:meth:`model_hashes` of the models under ``photos``, without reading a photo."""
-        from adapt.colmap import find_models
+        from adapt.pairs.colmap import find_models
 
         return {obj: _model_hash(folder) for obj, folder in find_models(photos).items()}
 
@@ -176,7 +176,7 @@ class PhotoPairs:
             self.view(i, 0), self.view(i, 1)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        from adapt.data import _view_tensors
+        from adapt.pairs.rendered import _view_tensors
 
         rec = self.records[index]
         item: dict[str, Any] = {}
@@ -202,7 +202,7 @@ def _model_hash(folder: Path) -> str:
 def photo_set_spec(
     hashes: Mapping[str, str], subsets: list[str], pairs: int | Mapping[str, int], photos_conf: Any
 ) -> dict[str, Any]:
-    """The pair-set part of a protocol (:mod:`adapt.protocol`) for posed photos: which photo
+    """The pair-set part of a protocol (:mod:`adapt.core.protocol`) for posed photos: which photo
     models (by hash), the baselines, the pairs per object and how they were drawn."""
     return {
         "photos": dict(hashes),

@@ -216,7 +216,7 @@ def protocol_differences(
 def recorded_protocol(
     results: dict[str, Any], entry: dict[str, Any] | None = None
 ) -> dict[str, Any]:
-    """The protocol (:mod:`adapt.protocol`) of one run: ``entry`` is a sweep's model, None for
+    """The protocol (:mod:`adapt.core.protocol`) of one run: ``entry`` is a sweep's model, None for
     an eval result. Results written before protocols were recorded get one derived from their
     config and model identity, marked ``legacy`` (it then differs from every recorded one, so
     old and new results are not put side by side)."""

@@ -31,7 +31,7 @@ if TYPE_CHECKING:
     import torch
 
 #: Root of the repository (the folder that holds ``adapt/``).
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 class WeightsNotFound(FileNotFoundError):
@@ -134,7 +134,7 @@ def base_checkpoint(name: str, root: str | os.PathLike | None = None) -> Path:
 
     Args:
         name: the matcher, ``"omniglue"`` or ``"superglue"`` (the folder that
-            :data:`adapt.checkpoints.BASE_DIR` and ``adapt finetune --base`` use).
+            :data:`adapt.training.checkpoint_folder.BASE_DIR` and ``adapt finetune --base`` use).
         root: repository root; default :data:`REPO_ROOT`.
     """
     root = Path(root) if root is not None else REPO_ROOT
@@ -297,7 +297,8 @@ def weights_table(specs: Iterable[WeightSpec] | None = None) -> list[dict[str, A
 
 
 def format_weights_table(rows: list[dict[str, Any]]) -> str:
-    """Plain-text table of :func:`weights_table` rows: name, kind, status, then path or reason."""
+    """Plain-text table of :func:`weights_table` rows: name, kind, status, then path or reason
+    (and, where a row has ``what``, what the model is, on the next line)."""
     w_name = max([len("name")] + [len(r["name"]) for r in rows])
     w_kind = max([len("kind")] + [len(r.get("kind", "")) for r in rows])
     lines = [f"{'name':<{w_name}}  {'kind':<{w_kind}}  status   path / what to do"]
@@ -306,6 +307,8 @@ def format_weights_table(rows: list[dict[str, Any]]) -> str:
         lines.append(
             f"{r['name']:<{w_name}}  {r.get('kind', ''):<{w_kind}}  {r['status']:<7}  {detail}"
         )
+        if r.get("what"):
+            lines.append(f"{'':<{w_name}}  {'':<{w_kind}}  {'':<7}  = {r['what']}")
     n_ok = sum(r["status"] == "ok" for r in rows)
     lines.append(f"{n_ok}/{len(rows)} available")
     return "\n".join(lines)

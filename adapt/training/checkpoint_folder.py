@@ -16,14 +16,14 @@ import cv2
 import numpy as np
 import torch
 
-from adapt.data import FrozenFeatures
-from adapt.device import resolve_device
+from adapt.core.device import resolve_device
+from adapt.core.weights import REPO_ROOT, WeightsNotFound, sha256_file
 from adapt.models import BaseMatcher, get_matcher
+from adapt.pairs.rendered import FrozenFeatures
 from adapt.training.checkpoint import load_weights, read_card
-from adapt.weights import WeightsNotFound, sha256_file
 
 #: Default base checkpoints of the matchers that we pretrain ourselves (issue: pretraining).
-BASE_DIR = Path(__file__).resolve().parent.parent / "checkpoints" / "base"
+BASE_DIR = REPO_ROOT / "checkpoints" / "base"
 
 
 class CheckpointMismatch(ValueError):
@@ -106,8 +106,8 @@ def load_base(
         if name == "lightglue" and not model.conf["pretrained"]:
             return {"kind": "scratch"}
         if name == "lightglue":
+            from adapt.core.weights import bundled_weight
             from adapt.models.lightglue import FEATURES
-            from adapt.weights import bundled_weight
 
             path = model.conf["weights"] or bundled_weight(FEATURES[model.conf["features"]]["file"])
             return {"kind": "pretrained", "path": str(path), "sha256": sha256_file(path)}
@@ -173,6 +173,29 @@ def model_origin(card: Mapping[str, Any] | None, matcher: str, features: Mapping
     return {"guidance": words, "features": local, "init": init}
 
 
+#: How a matcher or baseline is named in tables and listings.
+LABELS = {
+    "lightglue": "LightGlue",
+    "omniglue": "OmniGlue",
+    "superglue": "SuperGlue",
+    "sift+mnn": "SIFT+MNN",
+    "aliked+mnn": "ALIKED+MNN",
+}
+
+
+def label(matcher: str) -> str:
+    return LABELS.get(matcher, matcher)
+
+
+def card_title(card: Mapping[str, Any]) -> str:
+    """What the model of a checkpoint card is, e.g. ``OmniGlue (no DINOv2, ALIKED-n16,
+    pretrained from LightGlue-ALIKED (sh100 200 + scenes 600 + scenes 800 steps))``."""
+    matcher = str((card.get("matcher") or {}).get("name") or "?")
+    features = card.get("features") or {}
+    guidance = (features.get("guidance") or {}).get("name") or "none"
+    return model_title(label(matcher), model_origin(card, matcher, features, guidance))
+
+
 def model_title(matcher_label: str, origin: Mapping[str, str] | None) -> str:
     """``OmniGlue (no DINOv2, ALIKED-n16, pretrained from LightGlue-ALIKED)``."""
     if not origin:
@@ -202,7 +225,7 @@ class MatchingPipeline:
         ``scores0`` (N), the matched point arrays ``points0``/``points1`` (K x 2) and
         ``valid0``/``valid1`` (N / M bool: real keypoints, which precede any padding).
         """
-        from adapt.data import _view_tensors, collate
+        from adapt.pairs.rendered import _view_tensors, collate
 
         item: dict[str, torch.Tensor] = {}
         scales = []

@@ -219,11 +219,11 @@ def scene_split(root: Path, conf: dict[str, Any]) -> dict[str, list[str]]:
 
 
 class MegaDepthPairs(Dataset):
-    """MegaDepth pairs with the item keys of :class:`adapt.data.MatchingPairs`.
+    """MegaDepth pairs with the item keys of :class:`adapt.pairs.rendered.MatchingPairs`.
 
     Args:
         conf: :data:`MEGADEPTH_DEFAULTS` (``root`` required).
-        features: :class:`adapt.data.FrozenFeatures`.
+        features: :class:`adapt.pairs.rendered.FrozenFeatures`.
         split: ``train`` (``train_scenes``, ``pairs_per_scene``) or ``val`` (``val_scenes``,
             ``val_pairs_per_scene``).
         labeler: default ``KeypointLabeler(MEGADEPTH_LABELS)``.
@@ -282,7 +282,7 @@ class MegaDepthPairs(Dataset):
                 self.features(self.view(n, v)[0])
 
     def __getitem__(self, index: int) -> dict[str, Tensor]:
-        from adapt.data import _scatter_labels, _view_tensors
+        from adapt.pairs.rendered import _scatter_labels, _view_tensors
 
         index = int(index)
         views = [self.view(index, v) for v in (0, 1)]

@@ -467,13 +467,13 @@ class HomographyLabeler:
 class HomographyPairs(Dataset):
     """Homography pairs of a list of images as matcher inputs with GT labels.
 
-    Items have the keys of :class:`adapt.data.MatchingPairs` (``keypoints0/1``,
+    Items have the keys of :class:`adapt.pairs.rendered.MatchingPairs` (``keypoints0/1``,
     ``descriptors0/1``, ``keypoint_scores0/1``, ``mask0/1``, ``image_size0/1``, ``dino0/1``
     when guidance is on, ``gt_matches0/1``, ``index``) with ``H_0to1`` (3x3) instead of the
     camera keys. Item ``i`` is pair ``i % pairs_per_image`` of image ``i // pairs_per_image``,
     a pure function of ``(seed, split, i)``; features come from the (cached)
-    :class:`adapt.data.FrozenFeatures`, so after :meth:`precompute` an item only regenerates
-    its two images (to find their cache entries) and labels the keypoints.
+    :class:`adapt.pairs.rendered.FrozenFeatures`, so after :meth:`precompute` an item only
+    regenerates its two images (to find their cache entries) and labels the keypoints.
     """
 
     def __init__(
@@ -536,7 +536,7 @@ class HomographyPairs(Dataset):
         return dict(item)
 
     def _make_item(self, index: int) -> dict[str, Tensor]:
-        from adapt.data import _scatter_labels, _view_tensors
+        from adapt.pairs.rendered import _scatter_labels, _view_tensors
 
         p = self.pair(index)
         w, h = (int(v) for v in self.conf["size"])

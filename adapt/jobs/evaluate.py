@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from adapt.checkpoints import model_origin
+from adapt.core.protocol import Protocol, make_protocol, scored_pairs_spec
 from adapt.evaluation.evaluate import (
     THRESHOLDS,
     EvalResult,
@@ -44,9 +44,9 @@ from adapt.evaluation.evaluate import (
     metric_heading,
 )
 from adapt.evaluation.pose import PoseEstimator
-from adapt.protocol import Protocol, make_protocol, scored_pairs_spec
-from adapt.recipe import build_config, eval_checks, eval_schema
+from adapt.jobs.recipe import build_config, eval_checks, eval_schema
 from adapt.training.checkpoint import to_jsonable
+from adapt.training.checkpoint_folder import model_origin
 from adapt.training.lock import run_lock
 from synth.config import (
     ConfigError,
@@ -70,7 +70,7 @@ class EvalError(RuntimeError):
 
 # ----------------------------------------------------------------------------- config
 def build_eval_config(recipe: str | None, overrides: Sequence[str] | None = None) -> dict:
-    """The config of ``adapt eval`` / ``adapt sweep``: :func:`adapt.recipe.build_config`."""
+    """The config of ``adapt eval`` / ``adapt sweep``: :func:`adapt.jobs.recipe.build_config`."""
     return build_config(recipe, overrides)
 
 
@@ -209,20 +209,20 @@ class EvalModel:
 
 def features_cache_dir(conf: dict[str, Any]) -> str:
     """Where frozen features are cached: ``features.cache_dir``, else ``data.cache_dir``/features
-    (the rule of :class:`adapt.finetuning.FinetuneJob`)."""
+    (the rule of :class:`adapt.jobs.finetune.FinetuneJob`)."""
     return conf["features"].get("cache_dir") or str(Path(conf["data"]["cache_dir"]) / "features")
 
 
 class FeatureBank:
-    """One :class:`adapt.data.FrozenFeatures` per distinct features config (models share them,
-    so ALIKED or DINOv2 is loaded once per process)."""
+    """One :class:`adapt.pairs.rendered.FrozenFeatures` per distinct features config (models
+    share them, so ALIKED or DINOv2 is loaded once per process)."""
 
     def __init__(self, cache_dir: str, device: str) -> None:
         self.cache_dir, self.device = cache_dir, device
         self._by_conf: dict[str, Any] = {}
 
     def get(self, fconf: dict[str, Any]) -> Any:
-        from adapt.data import FrozenFeatures
+        from adapt.pairs.rendered import FrozenFeatures
 
         fconf = {k: copy.deepcopy(v) for k, v in fconf.items() if k not in ("cache_dir", "device")}
         fconf["cache_dir"], fconf["device"] = self.cache_dir, self.device
@@ -272,11 +272,11 @@ def _check_lightglue_features(model: Any, features: Any, where: str) -> None:
 def _checkpoint_model(
     path: Path, conf: dict[str, Any], bank: FeatureBank, kind: str, name: str
 ) -> EvalModel:
-    from adapt.checkpoints import build_matcher, checkpoint_card, checkpoint_weights
-    from adapt.device import resolve_device
+    from adapt.core.device import resolve_device
+    from adapt.core.weights import sha256_file
     from adapt.evaluation.evaluate import matcher_fn
     from adapt.training import load_weights
-    from adapt.weights import sha256_file
+    from adapt.training.checkpoint_folder import build_matcher, checkpoint_card, checkpoint_weights
 
     card = checkpoint_card(path)
     if "matcher" not in card or "features" not in card:
@@ -347,10 +347,10 @@ def _apply_match_threshold(
 def _base_model(
     name: str, conf: dict[str, Any], bank: FeatureBank, base: Path | None = None
 ) -> EvalModel:
-    from adapt.checkpoints import default_base, load_base
-    from adapt.device import resolve_device
+    from adapt.core.device import resolve_device
     from adapt.evaluation.evaluate import matcher_fn
     from adapt.models import get_matcher
+    from adapt.training.checkpoint_folder import default_base, load_base
 
     if base is not None or name != "lightglue":
         # Our pretrained base checkpoints are ordinary checkpoint folders with a card.
@@ -395,7 +395,7 @@ def load_eval_model(
 
 
 def model_protocol(model: EvalModel, conf: dict[str, Any]) -> Protocol:
-    """The :class:`adapt.protocol.Protocol` under which ``conf`` evaluates ``model``."""
+    """The :class:`adapt.core.protocol.Protocol` under which ``conf`` evaluates ``model``."""
     ev = conf["eval"]
     test = scored_pairs_spec(
         conf["render"], parse_baselines(ev["baselines"]), int(ev["pairs_per_object"]),
@@ -415,11 +415,11 @@ def validate_threshold(
     fine-tunes' rule on ``val_objects`` (:mod:`adapt.evaluation.operating_point`), unless
     ``eval.match_threshold`` fixes one for its matcher or the model's card already holds one;
     so a gain compares two models validated alike."""
-    from adapt.data import MatchingPairs, render_sets
-    from adapt.device import resolve_device
+    from adapt.core.device import resolve_device
     from adapt.evaluation.operating_point import choose_match_threshold
     from adapt.evaluation.pose import PoseEstimator
-    from adapt.recipe import VAL_SEED_OFFSET, threshold_pairs
+    from adapt.jobs.recipe import VAL_SEED_OFFSET, threshold_pairs
+    from adapt.pairs.rendered import MatchingPairs, render_sets
     from synth.gt import KeypointLabeler
 
     fixed = fixed_match_threshold(conf, model.matcher)
@@ -449,7 +449,7 @@ def validate_threshold(
 # ----------------------------------------------------------------------------- objects
 def scan_loadable(meshes: str | Path, conf: dict[str, Any]) -> list[Any]:
     """Loadable objects under ``meshes`` sorted by id (unloadable ones are logged, skipped)."""
-    from adapt.finetuning import check_loadable
+    from adapt.jobs.finetune import check_loadable
     from synth.meshes import scan_meshes
 
     meshes = Path(meshes)
@@ -511,7 +511,7 @@ def render_test_sets(
     meshes: str | Path, objects: Sequence[Any], conf: dict[str, Any], progress: bool
 ) -> list[Any]:
     """Render (or reuse from the cache) the test pairs: one dataset per baseline."""
-    from adapt.data import render_sets
+    from adapt.pairs.rendered import render_sets
 
     ev = conf["eval"]
     n = int(ev["pairs_per_object"])
@@ -581,7 +581,7 @@ def evaluate_model(
     "rot_err"}}`` for the kept pairs (keys: :func:`pair_key`): the predicted matches whose GT
     label is not ignored (-2), with ``correct`` from the GT labels (for pictures).
     """
-    from adapt.data import MatchingPairs
+    from adapt.pairs.rendered import MatchingPairs
     from synth.gt import KeypointLabeler
 
     pairs = MatchingPairs(list(datasets), model.features, KeypointLabeler(conf["labels"]))

@@ -13,7 +13,7 @@ names another. Each run is compared with the reference on the test pairs both ho
   worse (:func:`clustered_difference`): pairs of one object are not independent;
 - failures and match precision.
 
-Runs must have been evaluated under the same protocol (:mod:`adapt.protocol`: features and
+Runs must have been evaluated under the same protocol (:mod:`adapt.core.protocol`: features and
 keypoint count, operating point, pose estimator and backend, labels, test-set render spec) and
 on the same pairs (by subset and pair id). Otherwise the comparison stops and names the fields
 that differ (``--allow FIELD`` accepts a difference knowingly); ``--common`` compares on the
@@ -31,13 +31,14 @@ from typing import Any
 
 import numpy as np
 
+from adapt.core.protocol import protocol_differences, recorded_protocol
 from adapt.evaluation.evaluate import THRESHOLDS
 from adapt.evaluation.metrics import clustered_difference, paired_difference
-from adapt.evaluation.run import RESULTS_FORMAT as EVAL_FORMAT
-from adapt.evaluation.run import restore_pairs, row_key, subset_order
-from adapt.protocol import protocol_differences, recorded_protocol
-from adapt.report import paired_gain, success_by_pair
-from adapt.sweep import RESULTS_FORMAT as SWEEP_FORMAT
+from adapt.jobs.evaluate import RESULTS_FORMAT as EVAL_FORMAT
+from adapt.jobs.evaluate import restore_pairs, row_key, subset_order
+from adapt.studies.report import paired_gain, success_by_pair
+from adapt.studies.sweep import RESULTS_FORMAT as SWEEP_FORMAT
+from synth.dataset import json_file, read_json
 
 
 class CompareError(ValueError):
@@ -52,7 +53,7 @@ class EvalRun:
         name: label in the table.
         source: the results.json it came from.
         pairs: per-pair rows (``subset``, ``pair_id``, ``mesh_id``, ``rot_err``, ...).
-        protocol: how it was scored (:func:`adapt.protocol.recorded_protocol`), compared
+        protocol: how it was scored (:func:`adapt.core.protocol.recorded_protocol`), compared
             between runs.
     """
 
@@ -73,15 +74,15 @@ def load_runs(spec: str) -> list[EvalRun]:
     if not sep:
         name, raw = "", spec
     path = Path(raw)
-    file = path / "results.json" if path.is_dir() else path
-    if not file.is_file():
+    file = json_file(path / "results.json" if path.is_dir() else path)
+    if file is None:
         raise CompareError(
             f"{raw}: no results.json; give an `adapt eval --out` folder, its results.json, or "
             "an `adapt sweep --out` folder"
         )
     try:
-        results = json.loads(file.read_text())
-    except json.JSONDecodeError as e:
+        results = read_json(file)
+    except (json.JSONDecodeError, OSError, EOFError) as e:
         raise CompareError(f"{file}: not JSON ({e})") from e
     fmt = results.get("format")
     if fmt == EVAL_FORMAT:
@@ -136,6 +137,34 @@ def _failures_precision(rows: list[dict[str, Any]]) -> tuple[int, float]:
     pred = sum(int(p.get("n_predicted") or 0) for p in rows)
     corr = sum(int(p.get("n_correct") or 0) for p in rows)
     return failures, (100.0 * corr / pred if pred else math.nan)
+
+
+def precision_by_object(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Pooled match precision (%) of each object's pairs (correct / predicted matches against the
+    depth labels); objects without a labelled prediction are left out (photos have no labels)."""
+    pred: dict[str, int] = {}
+    corr: dict[str, int] = {}
+    for p in rows:
+        if p.get("n_correct") is None:
+            continue
+        obj = p.get("mesh_id", p["pair_id"])
+        pred[obj] = pred.get(obj, 0) + int(p.get("n_predicted") or 0)
+        corr[obj] = corr.get(obj, 0) + int(p["n_correct"])
+    return {o: 100.0 * corr[o] / pred[o] for o in pred if pred[o]}
+
+
+def precision_gain(before: list[dict[str, Any]], after: list[dict[str, Any]]) -> dict[str, Any]:
+    """The change of match precision, object by object: ``gain`` (mean over the objects both
+    runs have, in points), ``se`` (its SE across objects, each object one draw; None for fewer
+    than two), ``objects``, ``better``, ``worse``."""
+    a, b = precision_by_object(before), precision_by_object(after)
+    common = sorted(set(a) & set(b))
+    d = np.array([b[o] - a[o] for o in common], dtype=np.float64)
+    if d.size == 0:
+        return {"gain": None, "se": None, "objects": 0, "better": 0, "worse": 0}
+    se = float(d.std(ddof=1) / math.sqrt(d.size)) if d.size > 1 else None
+    return {"gain": float(d.mean()), "se": se, "objects": int(d.size),
+            "better": int((d > 0).sum()), "worse": int((d < 0).sum())}  # fmt: skip
 
 
 def compare_runs(
@@ -215,6 +244,7 @@ def compare_runs(
                 row["object_se"] = 100.0 * c["se"] if math.isfinite(c["se"]) else None
                 row["objects_better"], row["objects_worse"] = c["better"], c["worse"]
                 row["objects"] = c["clusters"]
+                row["precision_gain"] = precision_gain(theirs, mine)
             rows.append(row)
     return {
         "reference": reference.name,
@@ -239,7 +269,8 @@ def compare_markdown(result: dict[str, Any]) -> str:
         "direction error); gains (of rot acc) are paired (same pairs), in points, with the pair "
         "standard error; "
         "the mean over the thresholds also gives the object-clustered SE and the objects that "
-        "got better / worse."
+        "got better / worse; precision = pooled match precision against the depth labels, "
+        "its gain the mean over objects with the SE across them."
         + (
             f" Protocol fields allowed to differ: {', '.join(result['allowed'])}."
             if result.get("allowed")
@@ -247,7 +278,7 @@ def compare_markdown(result: dict[str, Any]) -> str:
         ),
         "",
         f"| run | subset | pairs | rot acc@{ths} | max(R,t) acc@{ths} | rot gain @{ths} (SE) "
-        "| mean gain (pair SE, object SE) | objects +/- | failures | precision |",
+        "| mean gain (pair SE, object SE) | objects +/- | failures | precision (gain, SE) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
@@ -259,8 +290,12 @@ def compare_markdown(result: dict[str, Any]) -> str:
             objects = f"{r['objects_better']} / {r['objects_worse']} of {r['objects']}"
         else:
             gain, mean, objects = "reference", "", ""
+        precision = _num(r["precision"])
+        pg = r.get("precision_gain") or {}
+        if pg.get("gain") is not None:
+            precision += f" ({_num(pg['gain'], True)}, {_num(pg['se'])})"
         lines.append(
             f"| {r['run']} | {r['subset']} | {r['n']} | {acc} | {acc_max} | {gain} | {mean} | "
-            f"{objects} | {r['failures']} | {_num(r['precision'])} |"
+            f"{objects} | {r['failures']} | {precision} |"
         )
     return "\n".join(lines) + "\n"

@@ -1,7 +1,7 @@
 """``adapt eval --photos DIR``: pose accuracy on real, posed photos (COLMAP text models).
 
-Each COLMAP model under ``DIR`` is one object (:func:`adapt.colmap.find_models`). Per object and
-subset (``eval.baselines``: Easy 15-45 deg, Hard 60-90 deg, as for renders), up to
+Each COLMAP model under ``DIR`` is one object (:func:`adapt.pairs.colmap.find_models`). Per
+object and subset (``eval.baselines``: Easy 15-45 deg, Hard 60-90 deg, as for renders), up to
 ``eval.pairs_per_object`` image pairs whose relative rotation lies in the subset's range are
 drawn (seeded by ``photos.seed``; ``photos.pairs_per_object``, the command's
 ``--pairs-per-object``); each is matched, its relative pose estimated with the same
@@ -23,10 +23,10 @@ from typing import Any
 
 import numpy as np
 
+from adapt.core.protocol import make_protocol
 from adapt.evaluation.evaluate import pose_outcome, subset_name
-from adapt.evaluation.photo_pairs import PhotoPairs, photo_set_spec
 from adapt.evaluation.pose import PoseEstimator
-from adapt.evaluation.run import (
+from adapt.jobs.evaluate import (
     RESULTS_FORMAT,
     RESULTS_VERSION,
     EvalError,
@@ -41,7 +41,7 @@ from adapt.evaluation.run import (
     validate_threshold,
     write_json,
 )
-from adapt.protocol import make_protocol
+from adapt.pairs.photos import PhotoPairs, photo_set_spec
 from adapt.training.lock import run_lock
 from synth.config import merge
 from synth.outputs import check_output_dir
@@ -57,7 +57,7 @@ def photo_test_pairs(photos: str | Path, features: Any, conf: dict[str, Any]) ->
 
 
 def photo_protocol(model: Any, conf: dict[str, Any], pairs: PhotoPairs) -> Any:
-    """The protocol (:mod:`adapt.protocol`) of ``model`` scored on photo test pairs made by
+    """The protocol (:mod:`adapt.core.protocol`) of ``model`` scored on photo test pairs made by
     :func:`photo_test_pairs`: which photos and how pairs were drawn instead of how pairs were
     rendered, so runs on the same photos compare and rendered ones do not."""
     test_set = photo_set_spec(
@@ -117,7 +117,7 @@ def run_photo_eval(
     meshes: str | Path | None = None,
 ) -> dict[str, Any]:
     """The whole ``adapt eval --photos`` job; writes ``out/results.json`` (same layout as
-    :func:`adapt.evaluation.run.run_eval`) and, with ``draw > 0``, the first ``draw`` pairs of
+    :func:`adapt.jobs.evaluate.run_eval`) and, with ``draw > 0``, the first ``draw`` pairs of
     each subset to ``out/matches/`` (RANSAC inliers green, outliers red); returns the results.
 
     A model without a chosen threshold (a base, zero-shot) gets the one the fine-tunes' rule
@@ -125,9 +125,9 @@ def run_photo_eval(
     truth matches to choose on), so that it compares with a fine-tune validated alike."""
     from tqdm.auto import tqdm
 
-    from adapt.colmap import find_models
-    from adapt.data import collate
-    from adapt.viz import draw_pose_matches
+    from adapt.evaluation.viz import draw_pose_matches
+    from adapt.pairs.colmap import find_models
+    from adapt.pairs.rendered import collate
 
     start = time.time()
     conf = merge(eval_schema(), conf)
@@ -182,7 +182,7 @@ def run_photo_eval(
                 f"{', '.join(subsets)}; photograph the object from more directions or pass "
                 "--baseline with other ranges"
             )
-        # The protocol (adapt.protocol) of photo pairs: which photos and how pairs were drawn
+        # The protocol (adapt.core.protocol) of photo pairs: which photos and how pairs were drawn
         # instead of how pairs were rendered; runs on the same photos compare, rendered ones do not.
         results = {
             "format": RESULTS_FORMAT,

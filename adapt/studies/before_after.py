@@ -11,7 +11,9 @@ draws the same pairs before and after, and says in one line whether the gain is 
     OUT/compare.md   accuracy @5/10/20 per subset, paired gains, object-clustered SE
 
 The verdict uses the mean of rot acc @5/10/20 over all pairs and its object-clustered SE (the
-pair SE where only one object is held out): resolved when the gain exceeds two SE.
+pair SE where only one object is held out): resolved when the gain exceeds two SE. Where pose
+accuracy resolves nothing, the match precision against the depth labels (pooled per object,
+the SE across objects) may: a fine-tune that makes fewer wrong matches says so.
 """
 
 from __future__ import annotations
@@ -20,10 +22,10 @@ import copy
 from pathlib import Path
 from typing import Any
 
-from adapt.checkpoints import checkpoint_card
-from adapt.compare import compare_markdown, compare_runs, load_runs
-from adapt.evaluation.run import EvalError, run_eval, scan_loadable
-from adapt.weights import sha256_file
+from adapt.core.weights import sha256_file
+from adapt.jobs.evaluate import EvalError, run_eval, scan_loadable
+from adapt.studies.compare import compare_markdown, compare_runs, load_runs
+from adapt.training.checkpoint_folder import checkpoint_card
 from synth.config import deep_update, parse_overrides
 
 #: SE multiple at which a gain counts as shown (the report's rule).
@@ -54,12 +56,21 @@ def base_spec(card: dict[str, Any]) -> str:
 
 
 def verdict(row: dict[str, Any]) -> tuple[str, bool]:
-    """One line on the ``all`` row of :func:`adapt.compare.compare_runs` and whether the gain
-    is positive and resolved."""
+    """One line on the ``all`` row of :func:`adapt.studies.compare.compare_runs` and whether a
+    gain is shown: in pose accuracy (mean of rot acc @5/10/20), else in match precision (both
+    resolved at :data:`RESOLVED_AT` object-clustered SE)."""
     gain = row["mean_gain"]
     se = row["object_se"] if row.get("object_se") is not None else row.get("mean_se")
     what = "object-clustered SE" if row.get("object_se") is not None else "pair SE"
     where = f"on {row.get('objects', '?')} held-out objects ({row['n']} pairs)"
+    prec = row.get("precision_gain") or {}
+    p_gain, p_se = prec.get("gain"), prec.get("se")
+    p_text = (
+        f"match precision {p_gain:+.1f} +- {p_se:.1f} points (SE over {prec['objects']} objects)"
+        if p_gain is not None and p_se is not None
+        else None
+    )
+    p_shown = p_text is not None and p_gain > RESOLVED_AT * p_se
     if se is None:
         return f"fine-tuning changed mean rot acc by {gain:+.1f} points {where}; no SE", False
     text = f"{gain:+.1f} +- {se:.1f} points of mean rot acc @5/10/20 ({what}) {where}"
@@ -67,9 +78,16 @@ def verdict(row: dict[str, Any]) -> tuple[str, bool]:
         return f"fine-tuning gained {text}: resolved at 2 SE", True
     if gain < -RESOLVED_AT * se:
         return f"fine-tuning LOST {text}: resolved at 2 SE; keep the base", False
+    if p_shown:
+        return (
+            f"fine-tuning gained {p_text}: resolved at 2 SE; pose accuracy {text} is within 2 SE "
+            "(more held-out objects or pairs would tell)",
+            True,
+        )
+    tail = f"; {p_text}" if p_text else ""
     return (
-        f"no gain could be shown: {text} is within 2 SE (more held-out objects or pairs, or "
-        "more training data, would tell)",
+        f"no gain could be shown: {text} is within 2 SE{tail} (more held-out objects or pairs, "
+        "or more training data, would tell)",
         False,
     )
 

@@ -19,9 +19,9 @@ import logging
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from adapt.data import FrozenFeatures
 from adapt.evaluation.operating_point import DEFAULT_SE
 from adapt.evaluation.pose import PoseEstimator
+from adapt.pairs.rendered import FrozenFeatures
 from adapt.training import Trainer
 from synth.config import (
     Check,
@@ -36,7 +36,7 @@ from synth.config import (
 from synth.gt import KeypointLabeler
 from synth.pipeline import DEFAULT_RENDER_CONF, RENDER_CHECKS, drop_legacy_render_values
 
-log = logging.getLogger("adapt.recipe")
+log = logging.getLogger("adapt.jobs.recipe")
 
 #: The matcher of a recipe that names none (the bundled LightGlue-ALIKED weights).
 DEFAULT_MATCHER = "lightglue"
@@ -79,8 +79,8 @@ DATA_DEFAULTS: dict[str, Any] = {
 #: Keys added to the recipe after runs were made without them, with the value that gives the
 #: behaviour of those runs (``eval.val_threshold: model`` = validation at the matcher's
 #: threshold, as before the key existed). At that value a key is left out wherever configs are
-#: compared, so older runs keep their identity (adapt.sweep) and older sweeps still merge with
-#: newer ones (adapt.report).
+#: compared, so older runs keep their identity (adapt.studies.sweep) and older sweeps still merge
+#: with newer ones (adapt.studies.report).
 LEGACY_VALUES: dict[tuple[str, str], Any] = {
     ("eval", "val_threshold"): "model",
     # the rule picks each run's best checkpoint, so it is part of a run; runs of sweeps v5 / v6
@@ -217,7 +217,7 @@ EVAL_CHECKS = {
 }
 
 
-#: ``adapt eval --photos`` (:mod:`adapt.evaluation.photos`).
+#: ``adapt eval --photos`` (:mod:`adapt.jobs.evaluate_photos`).
 PHOTO_DEFAULTS: dict[str, Any] = {
     "max_size": 1024,  # longer image side (px) for feature extraction; larger photos shrink
     "seed": 0,  # seed of the pair draw per object and subset
@@ -371,7 +371,7 @@ def config_with(
 
 
 def finetune_part(conf: dict[str, Any]) -> dict[str, Any]:
-    """The sections of a full config that :class:`adapt.finetuning.FinetuneJob` accepts."""
+    """The sections of a full config that :class:`adapt.jobs.finetune.FinetuneJob` accepts."""
     out = {k: copy.deepcopy(conf[k]) for k in finetune_schema() if k in conf}
     out["eval"] = {
         "pose": copy.deepcopy(conf["eval"]["pose"]),

@@ -2,7 +2,7 @@
 
 For every matcher in ``sweep.matchers`` and every count in ``sweep.instances``, fine-tune on that
 many training objects (0 = the base weights as they are), evaluate every model on the same test
-pairs of held-out objects, and write the report (:mod:`adapt.report`).
+pairs of held-out objects, and write the report (:mod:`adapt.studies.report`).
 
 The split is fixed and shared: test objects are ``sweep.test_ids`` or a ``sweep.test_fraction``
 of the loadable objects (by ``sweep.seed``); the rest is the pool. The last
@@ -36,9 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from adapt.data import MatchingPairs
 from adapt.evaluation.pose import PoseEstimator
-from adapt.evaluation.run import (
+from adapt.jobs.evaluate import (
     BASELINE_MATCHERS,
     FeatureBank,
     dump_json,
@@ -57,7 +56,7 @@ from adapt.evaluation.run import (
     validate_threshold,
     write_json,
 )
-from adapt.recipe import (
+from adapt.jobs.recipe import (
     RUN_IRRELEVANT,
     drop_legacy_values,
     eval_schema,
@@ -65,6 +64,7 @@ from adapt.recipe import (
     recipe_schema,
     retarget,
 )
+from adapt.pairs.rendered import MatchingPairs
 from adapt.training.engine import SELECTION_KEYS
 from adapt.training.lock import run_lock
 from adapt.training.metrics_log import validation_history
@@ -72,7 +72,7 @@ from synth.config import merge
 from synth.gt import KeypointLabeler
 from synth.outputs import check_output_dir
 
-log = logging.getLogger("adapt.sweep")
+log = logging.getLogger("adapt.studies.sweep")
 
 RESULTS_FORMAT = "omniglue-adapt-sweep"
 RESULTS_VERSION = 1
@@ -217,8 +217,8 @@ def split_objects(
 
 def sweep_matchers(conf: dict[str, Any]) -> list[str]:
     """``sweep.matchers``, or lightglue plus every matcher with a base checkpoint on disk."""
-    from adapt.checkpoints import BASE_DIR
     from adapt.models import MATCHERS
+    from adapt.training.checkpoint_folder import BASE_DIR
 
     names = conf["sweep"]["matchers"]
     if names is None:
@@ -257,12 +257,12 @@ def recipe_identity(ft_conf: dict[str, Any]) -> dict[str, Any]:
 
 
 def finetune_conf(conf: dict[str, Any], matcher: str, n: int, split: Split) -> dict[str, Any]:
-    """The :class:`adapt.finetuning.FinetuneJob` config of one fine-tune of the sweep.
+    """The :class:`adapt.jobs.finetune.FinetuneJob` config of one fine-tune of the sweep.
 
     A matcher other than the recipe's takes its architecture and frozen features from its base
     checkpoint's card (:func:`sweep_base`), so that its base weights load.
     """
-    from adapt.checkpoints import checkpoint_card
+    from adapt.training.checkpoint_folder import checkpoint_card
 
     ft = finetune_part(conf)
     if matcher != conf["matcher"].get("name"):
@@ -350,7 +350,7 @@ def operating_point_current(card: dict[str, Any], ft_conf: dict[str, Any]) -> bo
     ``ft_conf`` asks for (``data.threshold_pairs``); a card written before that key chose on
     its ``data.val_pairs``. A stale one is re-chosen on resume, without training."""
     from adapt.evaluation.operating_point import rule_text
-    from adapt.recipe import threshold_pairs
+    from adapt.jobs.recipe import threshold_pairs
 
     op = card.get("operating_point")
     if not op:
@@ -371,7 +371,7 @@ def given_base(conf: dict[str, Any], matcher: str) -> Path | None:
 def sweep_base(conf: dict[str, Any], matcher: str) -> Path | None:
     """The base checkpoint folder of ``matcher`` in this sweep: ``sweep.bases`` names it, else
     the shipped base (None for lightglue: its bundled weights)."""
-    from adapt.checkpoints import default_base
+    from adapt.training.checkpoint_folder import default_base
 
     return given_base(conf, matcher) or default_base(matcher)
 
@@ -380,7 +380,11 @@ def check_sweep_bases(conf: dict[str, Any], matchers: list[str]) -> None:
     """Before any rendering: every ``sweep.bases`` entry names a swept matcher and a checkpoint
     of it, and every matcher starts from a base trained on the recipe's local features (the
     keypoint count may differ: ``sweep.same_keypoints``)."""
-    from adapt.checkpoints import check_base_features, checkpoint_card, checkpoint_weights
+    from adapt.training.checkpoint_folder import (
+        check_base_features,
+        checkpoint_card,
+        checkpoint_weights,
+    )
 
     given = conf["sweep"].get("bases") or {}
     if not isinstance(given, dict):
@@ -429,7 +433,7 @@ def base_sha256(matcher: str, base: Path | None = None) -> str | None:
     """sha256 of the base weights a fine-tune of ``matcher`` starts from: the checkpoint
     folder ``base``, else the shipped base (None for lightglue, whose bundled weights come with
     the installed wheel)."""
-    from adapt.checkpoints import checkpoint_weights, default_base, sha256_file
+    from adapt.training.checkpoint_folder import checkpoint_weights, default_base, sha256_file
 
     base = base if base is not None else default_base(matcher)
     return None if base is None else sha256_file(checkpoint_weights(base))
@@ -440,7 +444,7 @@ def ensure_finetune(
 ) -> dict[str, Any]:
     """Fine-tune into ``folder`` unless it already holds the finished run; returns its status.
     ``base``: the checkpoint folder it starts from where it is not the matcher's shipped base."""
-    from adapt.finetuning import FinetuneJob
+    from adapt.jobs.finetune import FinetuneJob
 
     with run_lock(folder, "the fine-tune folder"):  # checked under the lock: another sweep
         # may have finished it
@@ -553,7 +557,7 @@ def _evaluate_photos_cached(
     """Per-pair rows and protocol of one model on the photo test pairs (``--photos``), from
     ``out/evals/<key>.photos.json`` when that holds the same model, photos and scoring."""
     from adapt.evaluation.evaluate import evaluate_pairs
-    from adapt.evaluation.photos import photo_protocol
+    from adapt.jobs.evaluate_photos import photo_protocol
 
     protocol = photo_protocol(model, conf, pairs).to_json()
     backend = PoseEstimator(conf["eval"]["pose"]).backend_name
@@ -612,7 +616,7 @@ def _draw_matches(
 ) -> dict[str, dict[str, Any]]:
     """``matches_<matcher>_<subset>_<j>.png``: one row per model of that matcher (by #inst.)."""
     from adapt.evaluation.evaluate import subset_name
-    from adapt.viz import match_canvas, stack_rows
+    from adapt.evaluation.viz import match_canvas, stack_rows
     from synth.dataset import atomic_write_bytes, encode_png, read_image
 
     where = {record_key(r): (d.root, r) for d in datasets for r in d.records}
@@ -753,7 +757,7 @@ def prepare_sweep(
     ``sweep.matchers`` may run side by side on the same ``--out``; a last run with all matchers
     then writes the joint report from their cached fine-tunes and evaluations.
     """
-    from adapt.finetuning import FinetuneJob
+    from adapt.jobs.finetune import FinetuneJob
 
     meshes, out = Path(meshes), Path(out)
     check_output_dir(out, "--out")
@@ -791,15 +795,15 @@ def run_sweep(
     table. The photos choose nothing: thresholds and kept steps come from the validation
     objects as without them.
     """
-    from adapt.evaluation.photos import photo_test_pairs
-    from adapt.report import write_report
+    from adapt.jobs.evaluate_photos import photo_test_pairs
+    from adapt.studies.report import write_report
 
     start = time.time()
     meshes, out = Path(meshes), Path(out)
     check_output_dir(out, "--out")
     check_output_dir(conf["data"]["cache_dir"], "data.cache_dir")
     if photos is not None:
-        from adapt.colmap import ColmapError, find_models
+        from adapt.pairs.colmap import ColmapError, find_models
 
         try:
             find_models(photos)  # before any fine-tune
@@ -890,7 +894,7 @@ def run_sweep(
         raise SweepError("models were evaluated on different test pairs; delete evals/ and rerun")
     files = _draw_matches(models, viz, viz_ids, datasets, out)
 
-    from adapt.report import compute_gains, resolution
+    from adapt.studies.report import compute_gains, resolution
 
     results: dict[str, Any] = {
         "format": RESULTS_FORMAT,
@@ -941,8 +945,8 @@ def _photo_info(photo_sets: dict[int, Any]) -> dict[str, Any]:
 
 
 def summarise_rows(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """:func:`adapt.evaluation.run.summarise` of rows read back from JSON."""
-    from adapt.evaluation.run import restore_pairs
+    """:func:`adapt.jobs.evaluate.summarise` of rows read back from JSON."""
+    from adapt.jobs.evaluate import restore_pairs
 
     return summarise(restore_pairs(rows))
 

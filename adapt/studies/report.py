@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from adapt.checkpoints import model_title
+from adapt.core.protocol import recorded_protocol, require_same_protocol
 from adapt.evaluation.evaluate import THRESHOLDS, metric_heading
 from adapt.evaluation.metrics import (
     clustered_difference,
@@ -40,7 +40,7 @@ from adapt.evaluation.metrics import (
     pairs_needed,
     resolvable_difference,
 )
-from adapt.evaluation.run import (
+from adapt.jobs.evaluate import (
     dump_json,
     restore_pairs,
     row_key,
@@ -48,8 +48,9 @@ from adapt.evaluation.run import (
     summarise,
     write_json,
 )
-from adapt.protocol import recorded_protocol, require_same_protocol
-from adapt.recipe import RUN_IRRELEVANT, drop_legacy_values
+from adapt.jobs.recipe import RUN_IRRELEVANT, drop_legacy_values
+from adapt.training.checkpoint_folder import label, model_title
+from synth.dataset import json_file, read_json
 
 #: OmniGlue (Jiang et al., "OmniGlue: Generalizable Feature Matching with Foundation Model
 #: Guidance", CVPR 2024, arXiv:2405.12979), Table 4: pose accuracy (%, rotation error below
@@ -84,30 +85,19 @@ PAPER_PROTOCOL: dict[str, str] = {
     "pose": "RANSAC on the matches, rotation error by Rodrigues' formula",
 }
 
-LABELS = {
-    "lightglue": "LightGlue",
-    "omniglue": "OmniGlue",
-    "superglue": "SuperGlue",
-    "sift+mnn": "SIFT+MNN",
-    "aliked+mnn": "ALIKED+MNN",
-}
 
 #: Resolution assumptions: success rate p, before/after correlation rho, z standard errors.
 RESOLUTION_P, RESOLUTION_RHO, RESOLUTION_Z = 0.5, 0.5, 2.0
 
 
-def label(matcher: str) -> str:
-    return LABELS.get(matcher, matcher)
-
-
 # ----------------------------------------------------------------------------- numbers
 def load_results(folder: str | Path) -> dict[str, Any]:
-    """``folder/results.json`` of a sweep (or the file itself), checked."""
-    p = Path(folder)
-    p = p / "results.json" if p.is_dir() else p
-    if not p.is_file():
-        raise FileNotFoundError(f"no results.json at {p}; run `adapt sweep` first")
-    res = json.loads(p.read_text())
+    """``folder/results.json`` of a sweep (or the file itself; gzip-compressed too), checked."""
+    given = Path(folder)
+    p = json_file(given / "results.json" if given.is_dir() else given)
+    if p is None:
+        raise FileNotFoundError(f"no results.json at {given}; run `adapt sweep` first")
+    res = read_json(p)
     if res.get("format") != "omniglue-adapt-sweep":
         raise ValueError(
             f"{p} is not a sweep results.json (format {res.get('format')!r}); "
@@ -122,7 +112,7 @@ MERGEABLE_KEYS = ("matchers", "instances")
 
 #: Config keys (section, key) that may differ between merged sweeps because they change no
 #: number: where caches live, devices and worker counts (the fine-tunes' run-irrelevant keys,
-#: :data:`adapt.recipe.RUN_IRRELEVANT`, and ``eval.device``). ``data.threshold_pairs`` is
+#: :data:`adapt.jobs.recipe.RUN_IRRELEVANT`, and ``eval.device``). ``data.threshold_pairs`` is
 #: irrelevant to the weights but not to the results (it sets the pairs on which the operating
 #: point is chosen), so it must still agree.
 MERGE_IRRELEVANT: tuple[tuple[str, str], ...] = tuple(
@@ -135,7 +125,7 @@ def merge_results(sources: list[dict[str, Any]], names: list[str] | None = None)
     instance counts run as separate sweeps, on other machines): the union of their models.
 
     The sources must agree on everything but ``sweep.matchers`` / ``sweep.instances``: the
-    config (a key of :data:`adapt.recipe.LEGACY_VALUES` at its legacy value counts as absent,
+    config (a key of :data:`adapt.jobs.recipe.LEGACY_VALUES` at its legacy value counts as absent,
     so a sweep from before the key merges with a newer one; keys that change no number, such as
     cache folders and devices, :data:`MERGE_IRRELEVANT`, may differ), the split (test and
     validation objects, and training sets nested as one sweep's: equal for one count, each the
@@ -318,7 +308,7 @@ def paired_gain(
 
 
 def check_protocols(results: dict[str, Any]) -> None:
-    """Refuse a table whose rows were scored differently (:mod:`adapt.protocol`).
+    """Refuse a table whose rows were scored differently (:mod:`adapt.core.protocol`).
 
     Every model must share the test set, pose estimator and labels; the zero-shot and
     fine-tuned models of one matcher must share the whole protocol (features and operating

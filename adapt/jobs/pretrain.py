@@ -6,13 +6,13 @@ MegaDepth, and only then fine-tunes. This job does any of these stages with the 
 ``torchrun``, the same card), on one of two data sources:
 
 * ``data.source: homography`` (``--images DIR`` or ``--images skimage``):
-  :class:`adapt.homography.HomographyPairs` over a train / val / test split of the images;
-* ``data.source: megadepth`` (``--megadepth ROOT``): :class:`adapt.megadepth.MegaDepthPairs`.
+  :class:`adapt.pairs.homography.HomographyPairs` over a train / val / test split of the images;
+* ``data.source: megadepth`` (``--megadepth ROOT``): :class:`adapt.pairs.megadepth.MegaDepthPairs`.
 
 The frozen features are computed once per image through the feature cache
-(:class:`adapt.data.FrozenFeatures`), as in fine-tuning. Validation measures match precision
-and recall against the GT labels of the held-out pairs (the best checkpoint maximises ``f1``
-by default). ``--base`` starts from a previous stage (its card's history is carried over);
+(:class:`adapt.pairs.rendered.FrozenFeatures`), as in fine-tuning. Validation measures match
+precision and recall against the GT labels of the held-out pairs (the best checkpoint maximises
+``f1`` by default). ``--base`` starts from a previous stage (its card's history is carried over);
 ``--export DIR`` writes a slim ``best.safetensors`` (fp16) + ``card.json`` for shipping, e.g.
 as ``checkpoints/base/<matcher>/``, the default base of ``adapt finetune``.
 """
@@ -30,17 +30,12 @@ import cv2
 import numpy as np
 import torch
 
-from adapt.checkpoints import (
-    build_matcher,
-    card_core,
-    checkpoint_card,
-    checkpoint_weights,
-    load_base,
-)
-from adapt.data import FrozenFeatures, MatchingPairs, collate, render_sets
-from adapt.device import resolve_device
+from adapt.core.device import resolve_device
+from adapt.core.weights import sha256_file
 from adapt.evaluation.metrics import match_precision_recall
-from adapt.homography import (
+from adapt.models import MATCHERS, get_matcher
+from adapt.models.warm_start import lightglue_state, warm_start_from_lightglue
+from adapt.pairs.homography import (
     HOMOGRAPHY_DEFAULTS,
     HomographyLabeler,
     HomographyPairs,
@@ -49,14 +44,19 @@ from adapt.homography import (
     perturb_px,
     split_names,
 )
-from adapt.megadepth import MEGADEPTH_DEFAULTS, MEGADEPTH_LABELS, MegaDepthPairs
-from adapt.models import MATCHERS, get_matcher
-from adapt.models.warm_start import lightglue_state, warm_start_from_lightglue
+from adapt.pairs.megadepth import MEGADEPTH_DEFAULTS, MEGADEPTH_LABELS, MegaDepthPairs
+from adapt.pairs.rendered import FrozenFeatures, MatchingPairs, collate, render_sets
 from adapt.training import Trainer, load_weights, read_card, save_weights
 from adapt.training.checkpoint import read_pointer
+from adapt.training.checkpoint_folder import (
+    build_matcher,
+    card_core,
+    checkpoint_card,
+    checkpoint_weights,
+    load_base,
+)
 from adapt.training.lock import run_lock
 from adapt.training.seeding import derive_seed
-from adapt.weights import sha256_file
 from synth.config import (
     ConfigError,
     check_values,
@@ -73,7 +73,7 @@ from synth.outputs import check_output_dir
 from synth.pipeline import DEFAULT_RENDER_CONF
 from synth.procedural import write_scene_meshes
 
-log = logging.getLogger("adapt.pretrain")
+log = logging.getLogger("adapt.jobs.pretrain")
 
 DATA_DEFAULTS: dict[str, Any] = {
     "source": "homography",  # homography | megadepth
@@ -116,7 +116,7 @@ DATA_DEFAULTS: dict[str, Any] = {
 LABEL_DEFAULTS: dict[str, Any] = {
     "pos_th": 3.0,  # px: mutual nearest reprojection within this is a positive
     "neg_th": 5.0,  # px: no keypoint within this is unmatched
-    # depth sources only (megadepth); None: the source's default (adapt.megadepth)
+    # depth sources only (megadepth); None: the source's default (adapt.pairs.megadepth)
     "rel_tol": None,
     "background_unmatched": None,
     "ignore_edges": None,
@@ -566,13 +566,13 @@ class PretrainJob:
 
 
 def validation_photos(photos: Mapping[str, Any], features: Any) -> Any:
-    """The :class:`adapt.evaluation.photo_pairs.PhotoPairs` of ``photos.val``.
+    """The :class:`adapt.pairs.photos.PhotoPairs` of ``photos.val``.
 
     Raises:
         PretrainError: no such folder, no COLMAP model in it, or no pair in the subsets.
     """
-    from adapt.colmap import ColmapError
-    from adapt.evaluation.photo_pairs import PhotoPairs
+    from adapt.pairs.colmap import ColmapError
+    from adapt.pairs.photos import PhotoPairs
 
     wanted = {k: int(v) for k, v in photos["pairs"].items() if int(v) > 0}
     try:

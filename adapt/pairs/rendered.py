@@ -21,9 +21,9 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from adapt.device import resolve_device
+from adapt.core.device import resolve_device
+from adapt.core.weights import sha256_file
 from adapt.features import DinoV2, FeatureCache, extract_cached, get_extractor
-from adapt.weights import sha256_file
 from synth.cameras import parse_baseline
 from synth.config import ConfigError, merge
 from synth.dataset import DATASET_INFO, PairDataset, PairRecord, read_depth, read_image
@@ -31,7 +31,7 @@ from synth.gt import KeypointLabeler
 from synth.meshes import MeshRecord
 from synth.pipeline import DEFAULT_RENDER_CONF, render_identity, run_render
 
-log = logging.getLogger("adapt.data")
+log = logging.getLogger("adapt.pairs.rendered")
 
 
 class FrozenFeatures:

@@ -1,0 +1,2 @@
+"""Layer 2: pair sources as matcher inputs (rendered pairs, homographies, MegaDepth, posed
+photos)."""
