@@ -182,3 +182,34 @@ def test_max_error_accuracy_beside_the_rotation_accuracy(tmp_path):
     text = compare_markdown(result)
     assert "| rot acc@5/10/20 | max(R,t) acc@5/10/20 | rot gain @5/10/20 (SE) |" in text
     assert "| zero | easy | 9 | 22.2 / 33.3 / 44.4 | 11.1 / 22.2 / 33.3 | reference |" in text
+
+
+def test_compressed_results_read_as_named(tmp_path):
+    """A sweep's results.json kept as results.json.gz (docs/) is read by folder, by either name,
+    and gives the same runs; a corrupt one is named."""
+    import gzip
+
+    from synth.dataset import read_json
+
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    models = [
+        {"key": "lightglue-n0", "pairs": _pairs(REF)},
+        {"key": "lightglue-n10", "pairs": _pairs(NEW)},
+    ]
+    results = {
+        "format": SWEEP_FORMAT,
+        "estimator": "opencv USAC_MAGSAC",
+        "config": CONFIG,
+        "models": models,
+    }
+    with gzip.open(sweep / "results.json.gz", "wt") as f:
+        json.dump(results, f)
+    assert read_json(sweep / "results.json") == read_json(sweep / "results.json.gz") == results
+    for given in (sweep, sweep / "results.json", sweep / "results.json.gz"):
+        assert [r.name for r in load_runs(str(given))] == ["lightglue-n0", "lightglue-n10"]
+    (sweep / "results.json.gz").write_bytes(b"not gzip")
+    with pytest.raises(CompareError, match="results.json.gz: not JSON"):
+        load_runs(str(sweep))
+    with pytest.raises(FileNotFoundError, match="nor"):
+        read_json(tmp_path / "absent.json")
