@@ -285,7 +285,8 @@ def _cmd_before_after(args: argparse.Namespace) -> int:
 
     res = run_before_after(args.ckpt, args.meshes, args.out, list(args.overrides),
                            progress=not args.quiet, draw=args.draw)  # fmt: skip
-    print((Path(args.out) / "compare.md").read_text(), end="")
+    table = (Path(args.out) / "compare.md").read_text().rstrip("\n").removesuffix(res["verdict"])
+    print(table.rstrip("\n") + "\n")
     print(f"held-out objects: {', '.join(res['test_objects'])}")
     if args.draw:
         out = Path(args.out)
