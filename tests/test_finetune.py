@@ -601,3 +601,28 @@ def test_before_after_verdict_says_which_gain_is_shown():
     text, shown = verdict({**row, "mean_gain": -9.0})
     assert not shown and text.startswith("fine-tuning LOST")
     assert precision_gain([{"pair_id": "p", "n_predicted": 3}], [])["gain"] is None  # photos
+
+
+def test_resume_from_another_folder_reads_the_paths_as_the_run_did(tmp_path, monkeypatch):
+    """A run started in A with data.cache_dir=cache resumed from B reads A/cache (not B/cache),
+    and the same relative paths given again in A are no change."""
+    from adapt.jobs.finetune import FinetuneError, check_resume, resume_config
+
+    start, elsewhere, out = tmp_path / "A", tmp_path / "B", tmp_path / "A" / "run"
+    out.mkdir(parents=True)
+    elsewhere.mkdir()
+    recipe = {"data": {"cache_dir": "cache", "val_photos": "photos", "seed": 0},
+              "render": {"background": {"image_dir": "debian"}}, "train": {"steps": 4}}  # fmt: skip
+    (out / "card.json").write_text(json.dumps({"recipe": recipe, "cwd": str(start)}))
+    monkeypatch.chdir(elsewhere)
+    conf = resume_config(out, ["train.steps=8"])
+    assert conf["data"]["cache_dir"] == str(start / "cache")
+    assert conf["data"]["val_photos"] == str(start / "photos")
+    assert conf["render"]["background"]["image_dir"] == "debian"  # a name, not a path
+    card = json.loads((out / "card.json").read_text())
+    assert check_resume(card, conf, out) == {"train.steps": [4, 8]}
+    monkeypatch.chdir(start)
+    assert check_resume(card, {**recipe, "train": {"steps": 4}}, out) == {}
+    monkeypatch.chdir(elsewhere)  # the photos given again, relative, from B: other photos
+    with pytest.raises(FinetuneError, match="data.val_photos"):
+        check_resume(card, {**recipe, "train": {"steps": 4}}, out)

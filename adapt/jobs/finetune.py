@@ -16,6 +16,7 @@ import copy
 import hashlib
 import json
 import logging
+import os
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -291,6 +292,34 @@ def resume_changes(stored: Mapping[str, Any], conf: Mapping[str, Any]) -> dict[s
     return {k: [a.get(k), b.get(k)] for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
 
 
+#: Recipe keys that hold a path: a resume resolves them against the folder the run started in.
+PATH_KEYS: tuple[tuple[str, ...], ...] = (
+    ("data", "cache_dir"),
+    ("data", "val_photos"),
+    ("features", "cache_dir"),
+    ("render", "background", "image_dir"),
+)
+#: Values of :data:`PATH_KEYS` that are names, not paths.
+PATH_NAMES = ("debian",)
+
+
+def resolve_paths(conf: Mapping[str, Any], cwd: str | Path | None) -> dict[str, Any]:
+    """A copy of ``conf`` whose relative :data:`PATH_KEYS` are absolute, resolved against
+    ``cwd`` (the folder a run started in; None: left as they are)."""
+    out = copy.deepcopy(dict(conf))
+    if cwd is None:
+        return out
+    for key in PATH_KEYS:
+        parent = out
+        for k in key[:-1]:
+            parent = parent.get(k) if isinstance(parent, dict) else None
+        value = parent.get(key[-1]) if isinstance(parent, dict) else None
+        if isinstance(value, str) and value and value not in PATH_NAMES:
+            path = Path(value).expanduser()
+            parent[key[-1]] = str(path if path.is_absolute() else Path(cwd) / path)
+    return out
+
+
 def check_resume(card: Mapping[str, Any], conf: Mapping[str, Any], out: Path) -> dict[str, list]:
     """The changes a ``--resume`` of the run whose card is ``card`` makes (only those of
     :data:`RESUMABLE_CHANGES`, returned to be recorded).
@@ -299,7 +328,9 @@ def check_resume(card: Mapping[str, Any], conf: Mapping[str, Any], out: Path) ->
         FinetuneError: another key differs; the message names each with both values.
     """
     allowed = {".".join(k) for k in RESUMABLE_CHANGES}
-    changes = resume_changes(card.get("recipe") or {}, conf)
+    # paths compare as resolved where each was given (a resume from another folder)
+    stored = resolve_paths(card.get("recipe") or {}, card.get("cwd"))
+    changes = resume_changes(stored, resolve_paths(conf, os.getcwd()))
     if (conf.get("data") or {}).get("train_ids") is not None:
         # explicit training objects: the exclusion list only guards them (a sweep's lists
         # the tuning objects, which depend on its largest instance count)
@@ -320,7 +351,9 @@ def check_resume(card: Mapping[str, Any], conf: Mapping[str, Any], out: Path) ->
 def resume_config(out: str | Path, overrides: Sequence[str] = ()) -> dict[str, Any] | None:
     """The configuration of ``adapt finetune --resume`` into ``out``: the run's stored recipe
     (from its card) with ``overrides`` (``key=value``) on top, so a resume needs no repeated
-    overrides; None when ``out`` holds no card yet."""
+    overrides; its relative paths resolved against the folder the run started in (the card's
+    ``cwd``), so a resume from another folder reads the same caches and photos. None when
+    ``out`` holds no card yet."""
     from synth.config import deep_update, parse_overrides
 
     path = Path(out) / "card.json"
@@ -329,7 +362,8 @@ def resume_config(out: str | Path, overrides: Sequence[str] = ()) -> dict[str, A
     card = read_card(out)
     if "recipe" not in card:
         raise FinetuneError(f"{path} holds no recipe to resume from; start a new --out")
-    return deep_update(copy.deepcopy(card["recipe"]), parse_overrides(list(overrides)))
+    stored = resolve_paths(card["recipe"], card.get("cwd"))
+    return deep_update(stored, parse_overrides(list(overrides)))
 
 
 # ----------------------------------------------------------------------------- main entry
@@ -549,6 +583,8 @@ class FinetuneJob:
             "kind": "finetune",
             **card_core(self.name, self.model, self.features, self.base_entry),
             "recipe": self.conf,
+            # where the recipe's relative paths resolve (a resume from elsewhere uses it)
+            "cwd": os.getcwd(),
             "meshes": str(self.meshes),
             "instances": {
                 "train": [r.mesh_id for r in self.train_objs],
