@@ -62,7 +62,7 @@ from adapt.evaluation.metrics import paired_difference  # noqa: E402
 from adapt.jobs.recipe import recipe_checks, recipe_schema  # noqa: E402
 from adapt.studies.report import paired_gain  # noqa: E402
 from synth.config import check_values, deep_update, merge, parse_overrides  # noqa: E402
-from synth.dataset import read_json  # noqa: E402
+from synth.dataset import json_file, read_json  # noqa: E402
 
 #: per-pair fields kept from a scoring (enough for every number this script prints)
 ROW_FIELDS = ("mesh_id", "pair_id", "subset", "rot_err", "n_matches", "n_predicted", "n_correct")
@@ -259,7 +259,7 @@ def main() -> int:
 
     out = Path(args.out)
     for given, path in (("--split", args.split), ("--run", args.run and f"{args.run}/card.json")):
-        if path and not Path(path).is_file():
+        if path and json_file(path) is None:
             raise SystemExit(f"{given}: {path} is not a file (a sweep's results.json / a run)")
     results = read_json(args.split)
     split = results["split"]
