@@ -137,7 +137,9 @@ def load(
     cache_dir: str | None = "",
     **matcher_conf: Any,
 ) -> Matcher:
-    """Load a checkpoint folder (``card.json`` + weights) or a ``safetensors`` export.
+    """Load a checkpoint folder (``card.json`` + weights), a ``safetensors`` export, or a
+    matcher name: its shipped weights, zero-shot (``lightglue``: the bundled LightGlue-ALIKED
+    at the quick recipe's features and threshold; ``omniglue`` / ``superglue``: our bases).
 
     Args:
         which: ``best`` | ``last`` weights of a folder.
@@ -150,9 +152,19 @@ def load(
     (:func:`adapt.jobs.export.lightglue_run_settings`).
     """
     from adapt.jobs.export import lightglue_run_settings, read_safetensors_card
-    from adapt.training.checkpoint_folder import build_pipeline, checkpoint_card, checkpoint_weights
+    from adapt.models import MATCHERS
+    from adapt.training.checkpoint_folder import (
+        build_pipeline,
+        checkpoint_card,
+        checkpoint_weights,
+        default_base,
+    )
 
     path = Path(ckpt)
+    if not path.exists() and str(ckpt) in MATCHERS:
+        if str(ckpt) == "lightglue":
+            return Matcher(bundled_lightglue(device, matcher_conf), {})
+        path = default_base(str(ckpt))
     card = read_safetensors_card(path) if path.is_file() else None
     if card is not None:
         weights = path
@@ -167,6 +179,26 @@ def load(
         model.set_confidence(run_with["depth_confidence"], run_with["width_confidence"])
         settings = {**run_with, "why": why}
     return Matcher(pipe, settings)
+
+
+def bundled_lightglue(device: str = "auto", matcher_conf: dict[str, Any] | None = None) -> Any:
+    """LightGlue with its bundled ALIKED weights, zero-shot, on the quick recipe's features and
+    matcher settings (``matcher_conf`` on top), as a matching pipeline."""
+    from adapt.core.device import resolve_device
+    from adapt.jobs.recipe import build_config
+    from adapt.models import get_matcher
+    from adapt.pairs.rendered import FrozenFeatures
+    from adapt.training.checkpoint_folder import MatchingPipeline, load_base
+
+    conf = build_config("quick", matcher="lightglue")
+    mconf = {k: v for k, v in conf["matcher"].items() if k != "name"}
+    model = get_matcher("lightglue", {**mconf, **(matcher_conf or {})})
+    base = load_base(model, "lightglue", None)
+    features = FrozenFeatures({**conf["features"], "device": device, "cache_dir": ""})
+    card = {"kind": "pretrained", "matcher": {"name": "lightglue", "conf": dict(model.conf)},
+            "features": conf["features"], "base": base}  # fmt: skip
+    dev = resolve_device(device)
+    return MatchingPipeline(features, model.to(dev).eval(), card, dev)
 
 
 def evaluate(

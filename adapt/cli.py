@@ -238,9 +238,9 @@ def _cmd_scenes(args: argparse.Namespace) -> int:
 
 
 def _cmd_match(args: argparse.Namespace) -> int:
+    from adapt.api import load
     from adapt.evaluation.pose import PoseEstimator
     from adapt.evaluation.viz import draw_pose_matches, epipolar_inliers
-    from adapt.training.checkpoint_folder import load_pipeline
     from synth.dataset import read_image
     from synth.outputs import check_output_file
 
@@ -259,7 +259,8 @@ def _cmd_match(args: argparse.Namespace) -> int:
                   file=sys.stderr)  # fmt: skip
         images.append(img)
     img0, img1 = images
-    pipe = load_pipeline(args.ckpt, which=args.which, device=args.device, cache_dir="")
+    # as adapt.load: a checkpoint folder or a safetensors export, the same run settings
+    pipe = load(args.ckpt, which=args.which, device=args.device).pipeline
     res = pipe.match(img0, img1, long_side=args.resize)
     n = len(res["points0"])
     # No cameras known: inliers of a fundamental matrix (the pose estimator's pixel threshold).
@@ -536,7 +537,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("image0")
     p.add_argument("image1")
-    p.add_argument("--ckpt", required=True, help="checkpoint folder")
+    p.add_argument(
+        "--ckpt",
+        required=True,
+        help="checkpoint folder, safetensors export, or a "
+        "matcher name (its shipped weights, zero-shot: lightglue, omniglue, superglue)",
+    )
     p.add_argument("--which", default="best", help="best | last")
     p.add_argument("--out", default="matches.png", help="output picture")
     p.add_argument("--device", default="auto")
@@ -781,6 +787,10 @@ def _set_threads(n: int) -> None:
     cv2.setNumThreads(n)
 
 
+#: Arguments given by position, named as such in messages.
+POSITIONALS = ("image0", "image1", "ckpt", "dir", "sources", "runs")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one command; every error becomes one line ``adapt CMD: error: ...`` (a traceback
     only with ``--debug``): exit 2 for bad input, 1 for a failure of the run, 130 on Ctrl-C."""
@@ -794,6 +804,12 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(stray or rest)}")
     if rest:
         args.overrides = [*args.overrides, *rest]
+    empty = [k for k, v in vars(args).items() if v == "" and k not in ("command", "func")]
+    if empty:  # "" would mean the current folder: never what was meant
+        names = ", ".join(f"--{k.replace('_', '-')}" if k not in POSITIONALS else k for k in empty)
+        print(f"adapt {args.command}: error: {names} is empty; give a path or value",
+              file=sys.stderr)  # fmt: skip
+        return 2
     try:
         if getattr(args, "threads", None) is not None:
             _set_threads(args.threads)

@@ -109,9 +109,21 @@ def encode_depth(depth: np.ndarray) -> bytes:
 
 
 def read_image(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    """The ``H x W x 3`` uint8 RGB image at ``path`` (any format and bit depth OpenCV decodes).
+
+    Raises:
+        DatasetError: not a decodable image, or larger than OpenCV's pixel limit.
+    """
+    try:
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    except cv2.error as e:
+        raise DatasetError(
+            f"cannot read image {path}: OpenCV refused it ({str(e).strip().splitlines()[-1]}); "
+            "an image beyond OpenCV's limit of 2^30 pixels needs OPENCV_IO_MAX_IMAGE_PIXELS "
+            "raised, or shrink it first"
+        ) from e
     if img is None:
-        raise DatasetError(f"cannot read image {path}")
+        raise DatasetError(f"cannot read image {path}: not an image OpenCV can decode")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 

@@ -270,12 +270,13 @@ def _detect_objects(folder: Path, root: Path, entries: list[Path]) -> list[MeshR
         category = _fuel_category(folder / "metadata.pbtxt") or _default_category(obj_id)
         return [MeshRecord(obj_id, category, fuel, tex if tex.is_file() else None, "gso_fuel")]
 
-    # A dangling link is kept as an object so that loading it fails with a message and the
-    # object is listed among the skipped ones instead of vanishing from the scan.
+    # A dangling link or a folder named like a mesh is kept as an object so that loading it
+    # fails with a message and the object is listed among the skipped ones instead of
+    # vanishing from the scan.
     files = [
         p
         for p in entries
-        if p.suffix.lower() in MESH_SUFFIXES and (p.is_file() or _dangling_link(p))
+        if p.suffix.lower() in MESH_SUFFIXES and (p.is_file() or _dangling_link(p) or p.is_dir())
     ]
     if not files:
         return []
@@ -488,6 +489,11 @@ def _load_mesh(record: MeshRecord, path: Path, fail) -> LoadedMesh:
         raise fail(
             f"the mesh file is a symbolic link to {os.readlink(path)}, which does not exist",
             "point the link at the real file or copy the file in its place",
+        )
+    if path.is_dir():
+        raise fail(
+            "the mesh file is a folder",
+            "put the mesh file itself at this path (an unpacked archive may have nested it)",
         )
     if not path.is_file():
         raise fail(

@@ -91,6 +91,28 @@ def test_match_command_draws_inliers(trained, tmp_path, capsys):
     assert read_image(out).shape[0] > read_image(img).shape[0]  # the pair below a title band
 
 
+def test_match_takes_what_load_takes_and_names_what_it_was_given(trained, tmp_path, capsys):
+    """`adapt match --ckpt` reads a safetensors export and a matcher name as adapt.load does
+    (the same matches), and a file that is neither is named as typed."""
+    ckpt, cache, _, _ = trained
+    img0 = next(cache.rglob("image0.png"))
+    img1 = img0.with_name("image1.png")
+    export = tmp_path / "m.safetensors"
+    assert main(["export", str(ckpt), "--format", "safetensors", "--out", str(export)]) == 0
+    a = adapt.load(ckpt).match(img0, img1)["matches"]
+    assert torch.equal(adapt.load(export).match(img0, img1)["matches"], a)
+    capsys.readouterr()
+    assert main(["match", str(img0), str(img1), "--ckpt", str(export),
+                 "--out", str(tmp_path / "e.png")]) == 0  # fmt: skip
+    assert capsys.readouterr().out.startswith(f"{len(a)} matches")
+    zero = adapt.load("lightglue").match(img0, img1)
+    assert zero["matches"].shape[1] == 2 and len(zero["matches"]) > 0
+    assert main(["match", str(img0), str(img1), "--ckpt", str(img0),
+                 "--out", str(tmp_path / "x.png")]) == 2  # fmt: skip
+    err = capsys.readouterr().err
+    assert f"{img0} (a file) has no card.json beside it" in err
+
+
 def test_pose_pictures_colour_inliers_and_outliers(tmp_path):
     img = np.zeros((40, 40, 3), np.uint8)
     p = np.array([[5.0, 5.0], [30.0, 30.0]])

@@ -445,3 +445,29 @@ def test_a_render_whose_every_object_is_skipped_exits_2_and_leaves_nothing(tmp_p
     assert main(["render", "--meshes", str(meshes.parent), "--out", str(out), "--quiet"]) == 2
     assert "none of the 1 objects under --meshes" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_an_image_beyond_opencvs_pixel_limit_is_named(tmp_path):
+    """A PNG whose header claims 40000 x 40000 px: a one-line error naming the file and the
+    limit, not OpenCV's assertion text alone."""
+    import struct
+    import zlib
+
+    import cv2
+
+    from synth.dataset import DatasetError, read_image
+
+    ok, buf = cv2.imencode(".png", np.zeros((4, 4, 3), np.uint8))
+    data = bytearray(buf.tobytes())
+    ihdr = data[12:29]  # type + payload of the first chunk
+    ihdr[4:12] = struct.pack(">II", 40000, 40000)
+    data[12:29] = ihdr
+    data[29:33] = struct.pack(">I", zlib.crc32(bytes(ihdr)) & 0xFFFFFFFF)
+    bomb = tmp_path / "bomb.png"
+    bomb.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match="bomb.png: OpenCV refused it.*2\\^30 pixels"):
+        read_image(bomb)
+    junk = tmp_path / "junk.png"
+    junk.write_text("not an image")
+    with pytest.raises(DatasetError, match="junk.png: not an image OpenCV can decode"):
+        read_image(junk)

@@ -213,3 +213,15 @@ def test_compressed_results_read_as_named(tmp_path):
         load_runs(str(sweep))
     with pytest.raises(FileNotFoundError, match="nor"):
         read_json(tmp_path / "absent.json")
+
+
+def test_configs_of_sweeps_made_before_a_key_compare_as_legacy():
+    """A config without a key of LEGACY_VALUES equals one holding its legacy value (a sweep made
+    before data.val_photos existed merges with a newer one); another value stays."""
+    from adapt.jobs.recipe import drop_legacy_values
+
+    old = {"data": {"seed": 0}, "eval": {}}
+    new = {"data": {"seed": 0, "val_photos": None}, "eval": {"val_threshold": "model"}}
+    assert drop_legacy_values(old) == drop_legacy_values(new) == {"data": {"seed": 0}, "eval": {}}
+    other = drop_legacy_values({"data": {"seed": 0, "val_photos": "photos/"}})
+    assert other == {"data": {"seed": 0, "val_photos": "photos/"}}

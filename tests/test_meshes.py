@@ -144,6 +144,20 @@ def test_gso_attaches_texture_png(tmp_path):
     check_normalised(loaded, TET_V)
 
 
+def test_a_folder_named_like_a_mesh_is_listed_not_lost(tmp_path):
+    """An unpacked archive that nested model.obj/ as a folder: the object is scanned and fails
+    to load with what to do, so it is listed among the skipped ones."""
+    write_gso(tmp_path / "mugs" / "Red_Mug")
+    write_gso(tmp_path / "mugs" / "Blue_Mug")
+    mesh = tmp_path / "mugs" / "Blue_Mug" / "model.obj"
+    mesh.unlink()
+    mesh.mkdir()
+    recs = {r.mesh_id: r for r in scan_meshes(tmp_path)}
+    assert set(recs) == {"mugs/Red_Mug", "mugs/Blue_Mug"}
+    with pytest.raises(MeshError, match="is a folder"):
+        load_mesh(recs["mugs/Blue_Mug"])
+
+
 def test_gso_fuel_category_from_metadata(tmp_path):
     write_fuel(tmp_path / "Nike_Air", 'name: "Nike_Air"\ncategories {\n  first: "Shoe"\n}\n')
     write_fuel(tmp_path / "toys" / "Robot", 'name: "Robot"\n')  # no category: parent folder

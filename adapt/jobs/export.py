@@ -253,8 +253,11 @@ def read_safetensors_card(path: str | Path) -> dict[str, Any] | None:
     """The card in the header of a ``safetensors`` export, or None for other files."""
     from safetensors import safe_open
 
-    with safe_open(str(path), framework="pt") as f:
-        header = f.metadata() or {}
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            header = f.metadata() or {}
+    except Exception:  # noqa: BLE001 - not a safetensors file (an image, a pickle, ...)
+        return None
     if header.get("format") != SAFETENSORS_FORMAT:
         return None
     return json.loads(header["card"])

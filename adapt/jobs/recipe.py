@@ -122,8 +122,8 @@ def drop_legacy_values(conf: dict[str, Any]) -> dict[str, Any]:
     that hold their legacy value, nor those of the render section's own
     (:data:`synth.pipeline.LEGACY_RENDER_VALUES`)."""
     for (section, key), value in LEGACY_VALUES.items():
-        if isinstance(conf.get(section), dict) and conf[section].get(key) == value:
-            conf[section].pop(key)
+        if isinstance(conf.get(section), dict) and conf[section].get(key, value) == value:
+            conf[section].pop(key, None)  # absent counts as the legacy value
     if isinstance(conf.get("render"), dict):
         conf["render"] = drop_legacy_render_values(conf["render"])
     return conf

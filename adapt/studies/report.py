@@ -97,7 +97,15 @@ def load_results(folder: str | Path) -> dict[str, Any]:
     p = json_file(given / "results.json" if given.is_dir() else given)
     if p is None:
         raise FileNotFoundError(f"no results.json at {given}; run `adapt sweep` first")
-    res = read_json(p)
+    try:
+        res = read_json(p)
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError, EOFError) as e:
+        raise ValueError(
+            f"{p} cannot be read as JSON ({e}); it may be cut short: rerun the sweep "
+            "(finished fine-tunes and evaluations are reused) or restore the file"
+        ) from e
+    if not isinstance(res, dict):
+        raise ValueError(f"{p} is not a sweep results.json (a JSON object expected)")
     if res.get("format") != "omniglue-adapt-sweep":
         raise ValueError(
             f"{p} is not a sweep results.json (format {res.get('format')!r}); "

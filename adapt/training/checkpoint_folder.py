@@ -51,8 +51,14 @@ def checkpoint_card(path: str | Path) -> dict[str, Any]:
     folder = p if p.is_dir() else p.parent
     card = folder / "card.json"
     if not card.is_file():
+        where = f"{path}" if p.is_dir() else f"{path} (a file) has no card.json beside it and"
         raise WeightsNotFound(
-            f"{folder} has no card.json, so its matcher type and features are unknown"
+            f"{where} has no card.json, so its matcher type and features are unknown; pass a "
+            "checkpoint folder (best.safetensors + card.json), an `adapt export --format "
+            "safetensors` file, or a matcher name"
+            if p.is_dir()
+            else f"{where} is no `adapt export --format safetensors` file, so its matcher type "
+            "and features are unknown; pass its checkpoint folder or a matcher name"
         )
     return read_card(card)
 
