@@ -103,6 +103,26 @@ def owning_folder(path: str | Path) -> tuple[Path, str] | None:
     return None
 
 
+def check_not_owned(path: str | Path, what: str = "--out") -> Path:
+    """Check that the output folder ``path`` neither is nor lies in a checkpoint or dataset
+    folder (:func:`owning_folder`): a command's results never mix with a run's own files.
+
+    Raises:
+        OutputPathError: naming ``what``, the owning folder and its kind.
+    """
+    p = Path(path).expanduser()
+    here = next(((p, kind) for marker, kind in OWNED_FOLDER_MARKERS.items()
+                 if (p / marker).is_file()), None)  # fmt: skip
+    owner = here or owning_folder(p)
+    if owner is not None:
+        inside = "is" if owner[0].resolve() == p.resolve() else "lies in"
+        raise OutputPathError(
+            f"{what} {path} {inside} the {owner[1]} folder {owner[0]}; its results would mix "
+            f"with that folder's own files. Choose a {what} outside it"
+        )
+    return p
+
+
 def check_output_file(path: str | Path, what: str = "--out", inputs=()) -> Path:
     """Check that the file ``path`` can be written (its folder by :func:`check_output_dir`),
     is none of the command's ``inputs`` and does not lie in a checkpoint or dataset folder

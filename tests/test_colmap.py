@@ -310,3 +310,20 @@ def test_eval_out_holding_another_evaluation_is_refused(rendered, tmp_path, caps
     err = capsys.readouterr().err
     assert "already holds an evaluation of another model" in err
     assert json.loads((out / "results.json").read_text())["model"] == json.loads(first)["model"]
+
+
+def test_eval_out_in_a_checkpoint_or_dataset_folder_is_refused(rendered, tmp_path, capsys):
+    """An evaluation never writes into a checkpoint's or a rendered dataset's folder (its
+    results.json, lock and pictures would mix with that folder's own files)."""
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    (ckpt / "card.json").write_text("{}")
+    for out in (ckpt, ckpt / "eval", rendered):
+        before = sorted(p.name for p in Path(out).iterdir()) if Path(out).is_dir() else None
+        rc = main(["eval", "--photos", str(rendered / "colmap"), "--ckpt", "sift+mnn",
+                   "--out", str(out), "--quiet"])  # fmt: skip
+        assert rc == 2
+        err = capsys.readouterr().err
+        assert f"--out {out} " in err and "folder" in err and "Choose a --out outside it" in err
+        after = sorted(p.name for p in Path(out).iterdir()) if Path(out).is_dir() else None
+        assert after == before

@@ -53,7 +53,7 @@ from synth.config import (
     check_values,
     merge,
 )
-from synth.outputs import check_output_dir
+from synth.outputs import check_not_owned, check_output_dir
 
 log = logging.getLogger("adapt.eval")
 
@@ -639,6 +639,7 @@ def run_eval(
     start = time.time()
     conf = check_values(merge(eval_schema(), conf), eval_checks())
     parse_baselines(conf["eval"]["baselines"])  # fail fast on a bad spec
+    check_not_owned(out, "--out")
     out = check_output_dir(out, "--out")
     check_output_dir(conf["data"]["cache_dir"], "data.cache_dir")
     model = load_eval_model(ckpt, conf)

@@ -44,7 +44,7 @@ from adapt.jobs.evaluate import (
 from adapt.pairs.photos import PhotoPairs, photo_set_spec
 from adapt.training.lock import run_lock
 from synth.config import merge
-from synth.outputs import check_output_dir
+from synth.outputs import check_not_owned, check_output_dir
 
 
 def photo_test_pairs(photos: str | Path, features: Any, conf: dict[str, Any]) -> PhotoPairs:
@@ -134,6 +134,7 @@ def run_photo_eval(
     subsets = parse_baselines(conf["eval"]["baselines"])
     _check_photo_keys(meshes, conf)  # usage errors before any folder, model or render
     find_models(photos)
+    check_not_owned(out, "--out")
     out = check_output_dir(out, "--out", create=True)
     check_output_dir(conf["data"]["cache_dir"], "data.cache_dir")  # the feature cache
     model = load_eval_model(ckpt, conf)
