@@ -65,8 +65,15 @@ def as_rgb(image: Image) -> np.ndarray:
             f"expected 1 or 3 channels (H x W x 3 or C x H x W), got shape {tuple(arr.shape)}; "
             "drop an alpha channel first (image[..., :3])"
         )
+    if min(arr.shape[:2]) == 0:
+        raise ValueError(f"image of shape {tuple(arr.shape)} has no pixels")
     if np.issubdtype(arr.dtype, np.floating):
-        lo, hi = float(np.nanmin(arr)), float(np.nanmax(arr))
+        if not np.isfinite(arr).all():
+            raise ValueError(
+                f"{int((~np.isfinite(arr)).sum())} float pixels are NaN or infinite; fill them "
+                "(e.g. np.nan_to_num) or pass uint8"
+            )
+        lo, hi = float(arr.min()), float(arr.max())
         if not (0.0 <= lo and hi <= 1.0):
             raise ValueError(
                 f"float pixels must lie in [0, 1], got {lo:g}..{hi:g}; divide 0..255 floats "

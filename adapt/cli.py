@@ -115,6 +115,8 @@ def _cmd_demo_meshes(args: argparse.Namespace) -> int:
     from synth.outputs import check_output_dir
     from synth.procedural import write_demo_meshes
 
+    if args.n < 1 or args.seed < 0:
+        raise ConfigError(f"--n {args.n} --seed {args.seed}: give --n >= 1 and --seed >= 0")
     check_output_dir(args.out, "--out")
     folders = write_demo_meshes(args.out, n=args.n, seed=args.seed)
     print(f"{len(folders)} procedural demo meshes in {args.out}")
@@ -138,6 +140,12 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
     if stored is not None:
         # --resume continues the run as it was configured: its card's recipe, with only the
         # options and overrides given now on top (a change of its data or model is refused)
+        was = stored["matcher"]["name"]
+        if args.matcher is not None and args.matcher != was:
+            raise ConfigError(
+                f"--resume continues the {was} run in {out}; --matcher {args.matcher} would "
+                "change its model. Drop --matcher or start a new --out"
+            )
         conf = stored
         if args.instances is not None:
             conf["data"]["instances"] = args.instances
@@ -190,6 +198,10 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     if args.val_photos is not None:
         conf["photos"]["val"] = args.val_photos
     if args.evaluate is not None:
+        if args.eval_out:  # before the evaluation; never a file of the checkpoint evaluated
+            from synth.outputs import check_output_file
+
+            check_output_file(args.eval_out, "--eval-out", inputs=(args.evaluate,))
         res = evaluate_checkpoint(args.evaluate, conf, split=args.split, which=args.which,
                                   progress=not args.quiet)  # fmt: skip
         print(format_metrics(res))
@@ -408,12 +420,15 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 def _cmd_compare(args: argparse.Namespace) -> int:
     from adapt.studies.compare import compare_markdown, compare_runs, load_runs
+    from synth.outputs import check_output_file
 
     runs = [run for spec in args.runs for run in load_runs(spec)]
     result = compare_runs(runs, ref=args.ref, common=args.common, allow=args.allow or [])
     text = compare_markdown(result)
     print(text, end="")
     if args.out:
+        sources = [str(r.source) for r in runs]
+        check_output_file(args.out, "--out", inputs=sources)
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(text)
         print(f"wrote {args.out}")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -141,6 +142,11 @@ def deep_update(base: Mapping[str, Any], update: Mapping[str, Any]) -> dict:
             out[k] = copy.deepcopy(dict(v))
         elif isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
             out[k] = deep_update(out[k], v)
+        elif isinstance(v, Mapping) and out.get(k) is not None:
+            # a recipe's `render: fast` under `render.camera.fov_deg=60` is a mistake to name,
+            # not a value for the overrides to replace silently
+            raise ConfigError(f"'{k}' is {out[k]!r}, not a section of settings, so {dict(v)!r} "
+                              f"cannot go below it; write '{k}:' as a mapping of keys")  # fmt: skip
         else:
             out[k] = copy.deepcopy(v)
     return out
@@ -259,7 +265,7 @@ class Check:
             if isinstance(value, bool):
                 raise ValueError
             value = float(value)  # a string that is no number raises ValueError here
-            if value != value:  # NaN passes no bound
+            if not math.isfinite(value):  # NaN passes no bound; inf is no setting
                 raise ValueError
         elif self.kind == "bool" and not isinstance(value, bool):
             raise ValueError

@@ -27,6 +27,8 @@ import numpy as np
 import trimesh
 from PIL import Image
 
+from synth.outputs import OutputPathError
+
 #: ``texture(rng, size)`` -> ``size x size x 3`` uint8 texture atlas of one object.
 TextureSource = Callable[[np.random.Generator, int], np.ndarray]
 
@@ -712,12 +714,27 @@ def write_demo_meshes(out_dir: str | Path, n: int = 6, seed: int = 0) -> list[Pa
         folder = out_dir / kind / f"{kind}_{i:03d}"
         folders.append(folder)
         files = [folder / "texture.png", folder / "model.mtl", folder / "model.obj"]
-        if all(f.is_file() for f in files):
-            continue
-        mesh = demo_mesh(kind, np.random.default_rng([seed, i]))
         header = f"# omniglue-adapt procedural demo mesh: {kind}, seed {seed}, object {i}\n"
+        if all(f.is_file() for f in files) and _written_with(files[2], header):
+            continue
+        for f in files[1:]:  # never replace a file that no demo-meshes run wrote
+            if f.exists() and not _written_with(f, header):
+                raise OutputPathError(
+                    f"{f} exists and is not the demo mesh this command writes there (seed "
+                    f"{seed}, object {i}); choose an empty --out for the demo meshes"
+                )
+        mesh = demo_mesh(kind, np.random.default_rng([seed, i]))
         _write_object(files, mesh, header, f"{kind}_{i:03d}")
     return folders
+
+
+def _written_with(path: Path, header: str) -> bool:
+    """Whether the text file ``path`` starts with ``header`` (a demo mesh of that seed)."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(len(header.encode())) == header.encode()
+    except OSError:
+        return False
 
 
 def _write_object(files: list[Path], mesh: trimesh.Trimesh, header: str, name: str) -> None:

@@ -471,3 +471,70 @@ def test_an_image_beyond_opencvs_pixel_limit_is_named(tmp_path):
     junk.write_text("not an image")
     with pytest.raises(DatasetError, match="junk.png: not an image OpenCV can decode"):
         read_image(junk)
+
+
+def test_battery_findings_fail_with_what_was_given(tmp_path, capsys):
+    """Inputs of bench/bad_inputs_battery.py that gave a wrong result or replaced a file: each
+    now fails in one line naming what was given, and the files are as they were."""
+    from adapt.api import as_rgb
+    from adapt.cli import main
+    from adapt.jobs.recipe import build_config
+    from adapt.pairs.colmap import ColmapError, read_cameras, read_images
+    from synth.config import ConfigError
+
+    # demo-meshes never replaces a mesh it did not write; a count below 1 is refused
+    user = tmp_path / "meshes" / "box" / "box_000" / "model.obj"
+    user.parent.mkdir(parents=True)
+    user.write_text("v 0 0 0\n")
+    assert main(["demo-meshes", "--out", str(tmp_path / "meshes"), "--n", "2"]) == 2
+    assert "is not the demo mesh" in capsys.readouterr().err and user.read_text() == "v 0 0 0\n"
+    assert main(["demo-meshes", "--out", str(tmp_path / "dm"), "--n", "-2"]) == 2
+    assert "--n -2" in capsys.readouterr().err
+    # no infinite setting; a recipe section written as text is named, not replaced
+    with pytest.raises(ConfigError, match="train.lr"):
+        build_config("quick", ["train.lr=.inf"])
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("render: fast\n")
+    with pytest.raises(ConfigError, match="'render' is 'fast', not a section"):
+        build_config(str(bad), ["render.camera.fov_deg=60"])
+    # a resume keeps its model
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "card.json").write_text(json.dumps({"recipe": build_config("quick")}))
+    rc = main(["finetune", "--meshes", str(tmp_path / "meshes"), "--out", str(out), "--resume",
+               "--matcher", "omniglue"])  # fmt: skip
+    assert rc == 2 and "--matcher omniglue would change its model" in capsys.readouterr().err
+    # COLMAP text models: a short line, a zero focal length, a zero quaternion
+    cams = tmp_path / "cameras.txt"
+    for line, what in (("1\n", "line 1: expected CAMERA_ID"),
+                       ("1 PINHOLE 64 48 0 0 32 24\n", "positive size and focal"),
+                       ("1 PINHOLE 64.5 48 50 50 32 24\n", "are integers")):  # fmt: skip
+        cams.write_text(line)
+        with pytest.raises(ColmapError, match=what):
+            read_cameras(cams)
+    ims = tmp_path / "images.txt"
+    ims.write_text("1 0 0 0 0 0 0 0 1 a.png\n\n")
+    with pytest.raises(ColmapError, match="line 1: .*a unit quaternion"):
+        read_images(ims, tmp_path)
+    # images without pixels or with NaN pixels
+    with pytest.raises(ValueError, match="has no pixels"):
+        as_rgb(np.zeros((0, 0, 3), np.uint8))
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        as_rgb(np.full((4, 5, 3), np.nan, np.float32))
+
+
+def test_compare_out_never_replaces_a_source(tmp_path, capsys):
+    from adapt.cli import main
+    from adapt.jobs.evaluate import RESULTS_FORMAT
+
+    src = tmp_path / "a" / "results.json"
+    src.parent.mkdir()
+    pairs = [{"subset": "easy", "pair_id": "o/0000", "mesh_id": "o", "rot_err": 1.0,
+              "failed": False}]  # fmt: skip
+    text = json.dumps({"format": RESULTS_FORMAT, "config": {}, "pairs": pairs})
+    src.write_text(text)
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "results.json").write_text(text)
+    rc = main(["compare", f"a={src}", f"b={tmp_path / 'b'}", "--out", str(src)])
+    assert rc == 2 and "is also an input" in capsys.readouterr().err
+    assert src.read_text() == text

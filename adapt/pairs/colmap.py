@@ -88,30 +88,42 @@ class ColmapModel:
         return self.cameras[image.camera_id]
 
 
-def _data_lines(path: Path) -> list[str]:
-    if not path.is_file():
-        raise ColmapError(f"{path} does not exist: expected a COLMAP text model")
-    return [ln for ln in path.read_text().splitlines() if not ln.startswith("#")]
-
-
 def read_cameras(path: Path) -> dict[int, ColmapCamera]:
     """``cameras.txt``: ``CAMERA_ID MODEL WIDTH HEIGHT PARAMS...``."""
     cams = {}
-    for ln in _data_lines(path):
-        if not ln.strip():
+    if not path.is_file():
+        raise ColmapError(f"{path} does not exist: expected a COLMAP text model")
+    for number, ln in enumerate(path.read_text().splitlines(), start=1):
+        if not ln.strip() or ln.startswith("#"):
             continue
         parts = ln.split()
+        where = f"{path}, line {number}"
+        if len(parts) < 4:
+            raise ColmapError(
+                f"{where}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS..., got {ln.strip()[:80]!r}"
+            )
         model = parts[1]
         if model not in CAMERA_MODELS:
             raise ColmapError(
                 f"{path}: camera model {model} is not supported ({', '.join(CAMERA_MODELS)}); "
                 "run `colmap image_undistorter` to get a PINHOLE model and undistorted images"
             )
-        params = np.array([float(x) for x in parts[4:]])
+        try:
+            cam_id, width, height = int(parts[0]), int(parts[2]), int(parts[3])
+            params = np.array([float(x) for x in parts[4:]])
+        except ValueError:
+            raise ColmapError(
+                f"{where}: CAMERA_ID, WIDTH and HEIGHT are integers and the parameters numbers, "
+                f"got {ln.strip()[:80]!r}"
+            ) from None
         if len(params) != len(CAMERA_MODELS[model]):
-            raise ColmapError(f"{path}: {model} takes {len(CAMERA_MODELS[model])} parameters")
-        cams[int(parts[0])] = ColmapCamera(int(parts[0]), model, int(parts[2]), int(parts[3]),
-                                           params)  # fmt: skip
+            raise ColmapError(f"{where}: {model} takes {len(CAMERA_MODELS[model])} parameters")
+        if width < 1 or height < 1 or not np.isfinite(params).all() or params[0] <= 0:
+            raise ColmapError(
+                f"{where}: a camera needs a positive size and focal length and finite "
+                f"parameters, got {ln.strip()[:80]!r}"
+            )
+        cams[cam_id] = ColmapCamera(cam_id, model, width, height, params)
     return cams
 
 
@@ -154,10 +166,12 @@ def read_images(path: Path, images: Path) -> list[ColmapImage]:
             image_id, camera_id = int(parts[0]), int(parts[8])
             q = [float(x) for x in parts[1:5]]
             t = [float(x) for x in parts[5:8]]
+            if not np.isfinite(q + t).all() or np.linalg.norm(q) < 1e-6:
+                raise ValueError  # a zero or non-finite quaternion, a non-finite position
         except ValueError:
             raise ColmapError(
-                f"{path}, line {number}: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, "
-                f"got {ln.strip()[:80]!r}"
+                f"{path}, line {number}: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME "
+                f"(a unit quaternion, finite numbers), got {ln.strip()[:80]!r}"
             ) from None
         if i + 1 < len(lines):
             points_number, points = lines[i + 1]
