@@ -533,7 +533,9 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--export", default=None, help="then write slim fp16 weights + card here")
     p.add_argument("--evaluate", default=None, metavar="CKPT", help="only test CKPT")
-    p.add_argument("--split", default="test", help="with --evaluate: test | val")
+    p.add_argument(
+        "--split", default="test", choices=("test", "val"), help="with --evaluate: test | val"
+    )
     p.add_argument(
         "--which",
         default="best",

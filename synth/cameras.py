@@ -246,8 +246,8 @@ class CameraSampler:
     #: Value checks (:func:`synth.config.check_values`); ``baseline`` is checked by
     #: :func:`parse_baseline`, which also reads its named presets.
     conf_checks = {
-        "width": Check("int", low=8),
-        "height": Check("int", low=8),
+        "width": Check("int", low=8, high=8192),
+        "height": Check("int", low=8, high=8192),
         "fov_deg": Check("float", above=0, below=180),
         # One number for both ends is allowed: the sampler reads them with _as_range.
         "elevation_deg": Check("range", low=-90, high=90, scalar=True),

@@ -170,18 +170,24 @@ def resolve_recipe(name_or_path: str | Path) -> Path:
     )
 
 
-def load_recipe(name_or_path: str | Path) -> dict:
+def load_recipe(name_or_path: str | Path, _chain: tuple[Path, ...] = ()) -> dict:
     """Read a YAML recipe; ``extends: other`` at the top level stacks it on another recipe."""
     path = resolve_recipe(name_or_path)
+    if path.resolve() in _chain:
+        loop = " -> ".join(str(p) for p in (*_chain, path.resolve()))
+        raise ConfigError(f"recipe {path} extends itself ({loop}); remove one 'extends:'")
     try:
         data = yaml.safe_load(path.read_text()) or {}
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"recipe {path} is not a text file ({e.reason}); give a YAML file") from e
     except yaml.YAMLError as e:
         raise ConfigError(f"recipe {path} is not valid YAML: {e}") from e
     if not isinstance(data, dict):
         raise ConfigError(f"recipe {path} must hold a mapping at the top level")
     parent = data.pop("extends", None)
     if parent:
-        base = load_recipe(path.parent / f"{parent}.yaml" if "/" not in parent else parent)
+        base = load_recipe(path.parent / f"{parent}.yaml" if "/" not in parent else parent,
+                           (*_chain, path.resolve()))  # fmt: skip
         data = deep_update(base, data)
     return data
 

@@ -538,3 +538,41 @@ def test_compare_out_never_replaces_a_source(tmp_path, capsys):
     rc = main(["compare", f"a={src}", f"b={tmp_path / 'b'}", "--out", str(src)])
     assert rc == 2 and "is also an input" in capsys.readouterr().err
     assert src.read_text() == text
+
+
+def test_battery_findings_that_were_internal_errors(tmp_path, capsys):
+    """Inputs that ended in 'unexpected ...: this is a bug': a recipe that extends itself or is
+    no text, a card without a known matcher, a confidence run of 0 steps, a compare source
+    without a path, and a fine-tune asked for no training pairs."""
+    from adapt.cli import main
+    from adapt.jobs.confidence import train_confidence
+    from adapt.jobs.recipe import build_config
+    from synth.config import ConfigError
+
+    loop = tmp_path / "my.yaml"
+    loop.write_text("extends: my\n")
+    with pytest.raises(ConfigError, match="extends itself"):
+        build_config(str(loop))
+    binary = tmp_path / "r.yaml"
+    binary.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00")
+    with pytest.raises(ConfigError, match="r.yaml is not a text file"):
+        build_config(str(binary))
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    (ckpt / "best.safetensors").write_bytes(b"")
+    cards = [({}, "names no known matcher"), ({"matcher": {"name": "foo"}}, "'foo'"),
+             ({"matcher": {"name": "lightglue"}}, "has no features section")]  # fmt: skip
+    for card, what in cards:
+        (ckpt / "card.json").write_text(json.dumps(card))
+        rc = main(["export", str(ckpt), "--format", "safetensors", "--out", str(tmp_path / "x.st")])
+        err = capsys.readouterr().err
+        assert rc == 2 and what in err and "card.json" in err and "bug" not in err
+    with pytest.raises(ConfigError, match="steps"):
+        train_confidence(ckpt, tmp_path, tmp_path / "cf", conf={"steps": 0})
+    assert main(["compare", "a=", f"b={tmp_path}"]) == 2
+    assert "no path after '='" in capsys.readouterr().err
+    with pytest.raises(Exception, match="asks for no training pairs"):
+        adapt_finetune_conf = build_config("quick", ["data.pairs={easy: 0, hard: 0}"])
+        from adapt.jobs.finetune import FinetuneJob
+
+        FinetuneJob(tmp_path, adapt_finetune_conf, tmp_path / "run")

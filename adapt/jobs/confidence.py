@@ -27,12 +27,23 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from synth.config import Check
+
 #: Training settings of :func:`train_confidence`.
 CONFIDENCE_DEFAULTS: dict[str, Any] = {
     "steps": 300,
     "lr": 1e-3,  # Adam; the heads are 1 linear layer each
     "batch_size": 4,
     "seed": 0,
+}
+
+
+#: Value checks of :data:`CONFIDENCE_DEFAULTS`.
+CONFIDENCE_CHECKS = {
+    "steps": Check("int", low=1),
+    "lr": Check("float", above=0),
+    "batch_size": Check("int", low=1),
+    "seed": Check("int", low=0),
 }
 
 
@@ -99,10 +110,11 @@ def train_confidence(
     from adapt.training.checkpoint import load_weights, save_weights, write_card
     from adapt.training.checkpoint_folder import build_matcher, checkpoint_card, checkpoint_weights
     from adapt.training.lock import run_lock
-    from synth.config import merge
+    from synth.config import check_values, merge
     from synth.outputs import check_output_dir
 
-    c = merge(CONFIDENCE_DEFAULTS, conf or {}, where="confidence.")
+    c = check_values(merge(CONFIDENCE_DEFAULTS, conf or {}, where="confidence."),
+                     CONFIDENCE_CHECKS)  # fmt: skip
     card = checkpoint_card(ckpt)
     if card["matcher"]["name"] != "lightglue" or card["matcher"]["conf"]["guidance"] != "none":
         raise ConfidenceError(f"{ckpt}: only unguided LightGlue checkpoints have confidence heads")

@@ -37,6 +37,7 @@ from adapt.training.checkpoint import load_weights, save_weights
 from adapt.training.checkpoint_folder import (
     apply_operating_point,
     build_matcher,
+    card_features,
     checkpoint_card,
     checkpoint_weights,
 )
@@ -200,6 +201,7 @@ def export_checkpoint(ckpt: str | Path, fmt: str, out: str | Path, which: str = 
         raise ExportError(f"--format must be one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")
     check_output_file(out, "--out")  # before the work, like every command's outputs
     card = checkpoint_card(ckpt)
+    card_features(card, Path(ckpt) / "card.json" if Path(ckpt).is_dir() else ckpt)
     weights = checkpoint_weights(ckpt, which)
     name = card["matcher"]["name"]
     model = build_matcher(card)

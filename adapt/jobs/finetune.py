@@ -360,6 +360,11 @@ def resume_config(out: str | Path, overrides: Sequence[str] = ()) -> dict[str, A
     if not path.is_file():
         return None
     card = read_card(out)
+    if card.get("kind", "finetune") != "finetune":
+        raise FinetuneError(
+            f"--out {out} holds an `adapt {card['kind']}` checkpoint, not a fine-tune to resume; "
+            f"choose a new --out (to start from it: --base {out})"
+        )
     if "recipe" not in card:
         raise FinetuneError(f"{path} holds no recipe to resume from; start a new --out")
     stored = resolve_paths(card["recipe"], card.get("cwd"))
@@ -388,6 +393,11 @@ class FinetuneJob:
         self.meshes, self.out = Path(meshes), Path(out)
         self.resume, self.progress = resume, progress
         data = conf["data"]
+        if not any(int(v) for v in dict(data["pairs"]).values()):  # before any render
+            raise FinetuneError(
+                f"data.pairs={dict(data['pairs'])} asks for no training pairs; give at least one "
+                "subset a count, e.g. data.pairs.easy=12"
+            )
         matcher_conf = dict(conf["matcher"])
         self.name = name = matcher_conf.pop("name")
         if name not in MATCHERS:

@@ -73,6 +73,8 @@ def load_runs(spec: str) -> list[EvalRun]:
     name, sep, raw = spec.partition("=")
     if not sep:
         name, raw = "", spec
+    if not raw:
+        raise CompareError(f"{spec!r}: no path after '='; give NAME=PATH, e.g. zero=report/zero")
     path = Path(raw)
     file = json_file(path / "results.json" if path.is_dir() else path)
     if file is None:

@@ -18,9 +18,9 @@ import torch
 
 from adapt.core.device import resolve_device
 from adapt.core.weights import REPO_ROOT, WeightsNotFound, sha256_file
-from adapt.models import BaseMatcher, get_matcher
+from adapt.models import MATCHERS, BaseMatcher, get_matcher
 from adapt.pairs.rendered import FrozenFeatures
-from adapt.training.checkpoint import load_weights, read_card
+from adapt.training.checkpoint import CardError, load_weights, read_card
 
 #: Default base checkpoints of the matchers that we pretrain ourselves (issue: pretraining).
 BASE_DIR = REPO_ROOT / "checkpoints" / "base"
@@ -60,7 +60,27 @@ def checkpoint_card(path: str | Path) -> dict[str, Any]:
             else f"{where} is no `adapt export --format safetensors` file, so its matcher type "
             "and features are unknown; pass its checkpoint folder or a matcher name"
         )
-    return read_card(card)
+    content = read_card(card)
+    matcher = content.get("matcher")
+    if not isinstance(matcher, dict) or matcher.get("name") not in MATCHERS:
+        got = matcher.get("name") if isinstance(matcher, dict) else matcher
+        raise CardError(
+            f"{card} names no known matcher (matcher.name: {got!r}; one of "
+            f"{', '.join(MATCHERS)}); restore the card or retrain"
+        )
+    return content
+
+
+def card_features(card: Mapping[str, Any], where: str | Path = "the card") -> dict[str, Any]:
+    """The ``features`` section of a checkpoint card (what the weights were trained on).
+
+    Raises:
+        CardError: the card has none.
+    """
+    features = card.get("features")
+    if not isinstance(features, dict):
+        raise CardError(f"{where} has no features section; restore the card or retrain")
+    return features
 
 
 def default_base(matcher: str) -> Path | None:
@@ -316,7 +336,7 @@ def build_pipeline(
     """The features and matcher that ``card`` describes, with ``weights`` loaded strictly and
     the card's validated threshold applied (:func:`apply_operating_point`); ``matcher_conf``
     overrides entries of the card's matcher config (its ``filter_threshold`` wins over both)."""
-    fconf = dict(card["features"])
+    fconf = dict(card_features(card))
     fconf["device"] = device
     if cache_dir is not None:
         fconf["cache_dir"] = cache_dir
