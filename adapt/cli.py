@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -312,6 +313,10 @@ def _cmd_before_after(args: argparse.Namespace) -> int:
 def _cmd_confidence(args: argparse.Namespace) -> int:
     from adapt.jobs.confidence import train_confidence
 
+    if args.steps is not None and args.steps < 1:
+        raise ConfigError(f"--steps {args.steps}: give at least 1 training step")
+    if args.lr is not None and not (math.isfinite(args.lr) and args.lr > 0):
+        raise ConfigError(f"--lr {args.lr}: give a learning rate > 0, e.g. --lr 1e-3")
     conf = {k: v for k, v in (("steps", args.steps), ("lr", args.lr)) if v is not None}
     entry = train_confidence(args.ckpt, args.meshes, args.out, conf, progress=not args.quiet)
     print(

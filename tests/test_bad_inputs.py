@@ -569,6 +569,10 @@ def test_battery_findings_that_were_internal_errors(tmp_path, capsys):
         assert rc == 2 and what in err and "card.json" in err and "bug" not in err
     with pytest.raises(ConfigError, match="steps"):
         train_confidence(ckpt, tmp_path, tmp_path / "cf", conf={"steps": 0})
+    for flag, value in (("--steps", "0"), ("--lr", "-1"), ("--lr", "nan")):
+        rc = main(["confidence", str(ckpt), "--meshes", str(tmp_path), "--out",
+                   str(tmp_path / "cf"), flag, value])  # fmt: skip
+        assert rc == 2 and f"{flag} " in capsys.readouterr().err
     assert main(["compare", "a=", f"b={tmp_path}"]) == 2
     assert "no path after '='" in capsys.readouterr().err
     with pytest.raises(Exception, match="asks for no training pairs"):
