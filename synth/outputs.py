@@ -93,10 +93,12 @@ OWNED_FOLDER_MARKERS = {
 }
 
 
-def owning_folder(path: str | Path) -> tuple[Path, str] | None:
+def owning_folder(path: str | Path, itself: bool = False) -> tuple[Path, str] | None:
     """The checkpoint or dataset folder (and its kind) that ``path`` lies in, if any: the
-    nearest folder above it that holds one of :data:`OWNED_FOLDER_MARKERS`."""
-    for folder in Path(path).expanduser().resolve().parents:
+    nearest folder above it (or, with ``itself``, ``path`` itself) that holds one of
+    :data:`OWNED_FOLDER_MARKERS`."""
+    p = Path(path).expanduser().resolve()
+    for folder in [p, *p.parents] if itself else p.parents:
         for marker, kind in OWNED_FOLDER_MARKERS.items():
             if (folder / marker).is_file():
                 return folder, kind
@@ -111,11 +113,9 @@ def check_not_owned(path: str | Path, what: str = "--out") -> Path:
         OutputPathError: naming ``what``, the owning folder and its kind.
     """
     p = Path(path).expanduser()
-    here = next(((p, kind) for marker, kind in OWNED_FOLDER_MARKERS.items()
-                 if (p / marker).is_file()), None)  # fmt: skip
-    owner = here or owning_folder(p)
+    owner = owning_folder(p, itself=True)
     if owner is not None:
-        inside = "is" if owner[0].resolve() == p.resolve() else "lies in"
+        inside = "is" if owner[0] == p.resolve() else "lies in"
         raise OutputPathError(
             f"{what} {path} {inside} the {owner[1]} folder {owner[0]}; its results would mix "
             f"with that folder's own files. Choose a {what} outside it"
