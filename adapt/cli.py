@@ -328,6 +328,18 @@ def _cmd_confidence(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_interpolate(args: argparse.Namespace) -> int:
+    from adapt.jobs.interpolate import interpolate_checkpoint
+    from adapt.training.checkpoint_folder import card_title, checkpoint_card
+
+    entry = interpolate_checkpoint(args.ckpt, args.out, args.alpha, args.start, args.which)
+    start = entry["start"].get("path") or entry["start"].get("from")
+    print(f"{args.out}: {args.alpha:g} x {entry['end']['path']} + {1 - args.alpha:g} x {start} "
+          f"(they lie {entry['distance_l2']:.2f} apart in weight space)")  # fmt: skip
+    print(f"= {card_title(checkpoint_card(args.out))}")
+    return 0
+
+
 def _cmd_weights(args: argparse.Namespace) -> int:
     from adapt.core.weights import format_weights_table, weights_table
     from adapt.training.checkpoint_folder import card_title, label, model_title
@@ -738,6 +750,23 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.set_defaults(func=_cmd_before_after)
 
+    p = sub.add_parser(
+        "interpolate",
+        help="mix a trained checkpoint with the weights it started from (weight-space ensemble)",
+        description="Write OUT: the checkpoint start + ALPHA x (CKPT - start), WiSE-FT's "
+        "weight-space ensemble. The start is what CKPT's card says it was trained from "
+        "(LightGlue's bundled weights, its base checkpoint, or the warm start from LightGlue of "
+        "a pretrained base) unless --start names another checkpoint of the same matcher.",
+    )
+    p.add_argument("ckpt", help="the trained checkpoint folder")
+    p.add_argument("--alpha", type=float, required=True,
+                   help="share of the trained weights, 0..1 (1: CKPT, 0: its start)")  # fmt: skip
+    p.add_argument("--out", required=True, help="new checkpoint folder")
+    p.add_argument("--start", default=None, help="checkpoint to mix with (default: CKPT's start)")
+    p.add_argument("--which", default="best", choices=("best", "last"),
+                   help="which weights of CKPT")  # fmt: skip
+    p.set_defaults(func=_cmd_interpolate)
+
     p = sub.add_parser("weights", help="list every weight file and where it resolves")
     p.set_defaults(func=_cmd_weights)
 
@@ -871,6 +900,7 @@ def _input_errors() -> tuple[type[BaseException], ...]:
     from adapt.jobs.evaluate import EvalError
     from adapt.jobs.export import ExportError
     from adapt.jobs.finetune import FinetuneError
+    from adapt.jobs.interpolate import InterpolateError
     from adapt.jobs.pretrain import PretrainError
     from adapt.pairs.homography import ImageSourceError
     from adapt.pairs.megadepth import MegaDepthError
@@ -896,6 +926,7 @@ def _input_errors() -> tuple[type[BaseException], ...]:
         MegaDepthError,
         EvalError,
         ExportError,
+        InterpolateError,
         SweepError,
         RunLocked,
         CheckpointMismatch,

@@ -196,6 +196,9 @@ def model_origin(card: Mapping[str, Any] | None, matcher: str, features: Mapping
         init = "LightGlue's bundled weights"
     else:
         init = "untrained" if matcher in ("omniglue", "superglue") else "no training"
+    mix = card.get("interpolation")
+    if mix:  # adapt interpolate: the weights lie alpha of the way from the start to these
+        init += f"; weights {float(mix['alpha']):g} of the way from its start"
     return {"guidance": words, "features": local, "init": init}
 
 
