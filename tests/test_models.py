@@ -27,6 +27,7 @@ CASES = {
     "omniglue-dense": ("omniglue", {**TINY, "guide_impl": "dense"}, "train"),
     "omniglue-noguide": ("omniglue", {**TINY, "guidance": "none"}, "train"),
     "omniglue-intra": ("omniglue", {**TINY, "guide_intra": True, "pos_embed": "self_only"}, "eval"),
+    "omniglue-rotary": ("omniglue", {**TINY, "guidance": "none", "pos_embed": "rotary"}, "train"),
     "superglue": ("superglue", TINY, "train"),
     "lightglue": ("lightglue", {}, "train"),
     "lightglue-eval": ("lightglue", {}, "eval"),

@@ -156,6 +156,45 @@ def test_warm_start_copies_lightglue_cross_attention():
     assert torch.allclose(ca(x1, x0, ones0), ref1, atol=1e-4)
 
 
+def test_rotary_omniglue_warm_start_computes_lightglues_blocks():
+    """pos_embed: rotary encodes positions as LightGlue does, so after the warm start all nine
+    blocks (self-attention with rotary positions, then cross-attention) are LightGlue's."""
+    from adapt.models.base import normalize_keypoints
+
+    state = lightglue_state("aliked")
+    model = get_matcher("omniglue", {"size": "paper", "guidance": "none", "pos_embed": "rotary",
+                                     "mlp_activation": "gelu"})  # fmt: skip
+    assert "pos_encoder" in warm_start_from_lightglue(model, state)
+    net = KorniaLightGlue(features=None, input_dim=128)
+    net.load_state_dict({**state, "confidence_thresholds": net.confidence_thresholds})
+    torch.manual_seed(0)
+    size = torch.tensor([[640.0, 480.0]])
+    k0, k1 = torch.rand(1, 40, 2) * size, torch.rand(1, 33, 2) * size
+    desc0, desc1 = torch.randn(1, 40, 128), torch.randn(1, 33, 128)
+    data = {"keypoints0": k0, "keypoints1": k1, "descriptors0": desc0, "descriptors1": desc1,
+            "image_size0": size, "image_size1": size}  # fmt: skip
+    with torch.no_grad():
+        d0, d1, r0, r1 = model.encode(data)
+        ones0, ones1 = torch.ones(1, 40, dtype=torch.bool), torch.ones(1, 33, dtype=torch.bool)
+        none = (None, None)
+        for layer in model.layers:
+            d0, d1 = layer(d0, d1, ones0, ones1, none, none, none, none, "dense", (r0, r1))
+        y0, y1 = net.input_proj(desc0), net.input_proj(desc1)
+        e0 = net.posenc(normalize_keypoints(k0, size))
+        e1 = net.posenc(normalize_keypoints(k1, size))
+        for block in net.transformers:
+            y0, y1 = block(y0, y1, e0, e1)
+    torch.testing.assert_close(d0, y0, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(d1, y1, atol=1e-4, rtol=1e-4)
+    # the positions are used: without them (zero frequencies) the blocks give other output
+    with torch.no_grad():
+        model.pos_encoder.Wr.weight.zero_()
+        z0, z1, r0, r1 = model.encode(data)
+        for layer in model.layers:
+            z0, z1 = layer(z0, z1, ones0, ones1, none, none, none, none, "dense", (r0, r1))
+    assert (z0 - y0).abs().max() > 0.1
+
+
 def test_warm_start_refuses_other_sizes():
     model = get_matcher("superglue", {"size": "cpu-small"})
     with pytest.raises(Exception, match="size: paper"):

@@ -192,12 +192,50 @@ def prepare_selection(sel: Selection | None, num_keys: int, impl: str) -> Select
     return selection_to_mask(sel, num_keys)
 
 
+class RotaryPositions(nn.Module):
+    """LightGlue's learnable Fourier features of keypoint positions, applied as a rotary
+    encoding (RoFormer, Su et al. 2021) to queries and keys: ``q . k`` then depends on the
+    *relative* position of the two keypoints, and the values (the descriptors) never see it.
+
+    Args:
+        head_dim: width of one attention head (the encoding is the same in every head).
+        gamma: the frequencies are drawn from N(0, gamma^-2) (LightGlue's initialisation).
+    """
+
+    def __init__(self, head_dim: int, gamma: float = 1.0) -> None:
+        super().__init__()
+        if head_dim % 2:
+            raise ValueError(f"rotary positions need an even head width, got {head_dim}")
+        self.Wr = nn.Linear(2, head_dim // 2, bias=False)
+        nn.init.normal_(self.Wr.weight, mean=0.0, std=gamma**-2)
+
+    def forward(self, kpts: Tensor) -> Tensor:
+        """B x N x 2 normalised keypoints -> 2 x B x N x Dh: the cosines and sines."""
+        angles = self.Wr(kpts)
+        return torch.stack([angles.cos(), angles.sin()], 0).repeat_interleave(2, dim=-1)
+
+
+def rotate_half(x: Tensor) -> Tensor:
+    """``(x1, x2, x3, x4, ...) -> (-x2, x1, -x4, x3, ...)`` over the last dimension."""
+    x1, x2 = x.unflatten(-1, (-1, 2)).unbind(-1)
+    return torch.stack((-x2, x1), -1).flatten(-2)
+
+
+def apply_rotary(x: Tensor, rotary: Tensor, heads: int) -> Tensor:
+    """Rotate each head of ``x`` (B x N x C, head-major) by ``rotary`` (2 x B x N x Dh)."""
+    xh = x.unflatten(-1, (heads, -1))  # B x N x H x Dh
+    cos, sin = rotary[0][:, :, None], rotary[1][:, :, None]
+    return (xh * cos + rotate_half(xh) * sin).flatten(-2)
+
+
 class AttentionalPropagation(nn.Module):
     """One message-passing step: multi-head attention then ``x <- x + MLP([x | message])``.
 
     With positions given (OmniGlue's position-guided attention) they shape the attention weights
-    but never the values: ``q = Wq(x + p_x)``, ``k = Wk(s + p_s)``, ``v = Wv s``. Without them it
-    is SuperGlue's attention (``q = Wq x``, ``k = Wk s``, ``v = Wv s``).
+    but never the values: ``q = Wq(x + p_x)``, ``k = Wk(s + p_s)``, ``v = Wv s``, or, as a
+    rotary encoding (``rotary``, self-attention: ``x`` and ``s`` are one image),
+    ``q = R(p_x) Wq x``, ``k = R(p_s) Wk s``. Without them it is SuperGlue's attention
+    (``q = Wq x``, ``k = Wk s``, ``v = Wv s``).
 
     Args:
         dim: descriptor width C.
@@ -223,6 +261,7 @@ class AttentionalPropagation(nn.Module):
         pos_source: Tensor | None = None,
         sel: Selection | Tensor | None = None,
         impl: str = "dense",
+        rotary: Tensor | None = None,
     ) -> Tensor:
         """Update ``x`` (B x N x C) with messages from ``source`` (B x M x C).
 
@@ -231,13 +270,18 @@ class AttentionalPropagation(nn.Module):
             pos_x, pos_source: B x N x C / B x M x C positional features, or None.
             sel: optional guidance selection of source keys per query (or its mask).
             impl: ``"gather"`` or ``"dense"``, see :func:`attend`.
+            rotary: 2 x B x N x Dh rotary encoding of the positions (:class:`RotaryPositions`)
+                for self-attention (``source`` is ``x``), or None.
 
         Returns:
             The updated B x N x C descriptors.
         """
         qx = x if pos_x is None else x + pos_x
         ks = source if pos_source is None else source + pos_source
-        message = attend(self.q(qx), self.k(ks), self.v(source), self.heads, mask_source, sel, impl)
+        q, k = self.q(qx), self.k(ks)
+        if rotary is not None:
+            q, k = apply_rotary(q, rotary, self.heads), apply_rotary(k, rotary, self.heads)
+        message = attend(q, k, self.v(source), self.heads, mask_source, sel, impl)
         message = self.merge(message)
         return x + self.mlp(torch.cat([x, message], -1))
 
@@ -267,17 +311,19 @@ class GNNBlock(nn.Module):
         sel_self: SelectionPair,
         sel_cross: SelectionPair,
         impl: str,
+        rotary: tuple[Tensor | None, Tensor | None] = (None, None),
     ) -> tuple[Tensor, Tensor]:
         """B x N x C, B x M x C descriptors -> updated descriptors.
 
         ``pos_*`` are the positional features used in self/cross attention (or None);
         ``sel_self`` the intra-image selections of images 0 and 1, ``sel_cross`` the
-        selections of image-1 keys for image-0 queries and vice versa (or None).
+        selections of image-1 keys for image-0 queries and vice versa (or None); ``rotary``
+        the rotary encodings of images 0 and 1 for self-attention (or None).
         """
         p0, p1 = pos_self
         d0, d1 = (
-            self.self_attn(d0, d0, mask0, p0, p0, sel_self[0], impl),
-            self.self_attn(d1, d1, mask1, p1, p1, sel_self[1], impl),
+            self.self_attn(d0, d0, mask0, p0, p0, sel_self[0], impl, rotary[0]),
+            self.self_attn(d1, d1, mask1, p1, p1, sel_self[1], impl, rotary[1]),
         )
         p0, p1 = pos_cross
         return (

@@ -20,6 +20,10 @@ Following the paper:
 
 Ablation switches (the paper's ablation rows): ``pos_embed`` ``"guided"`` (default), ``"none"``
 (no positional features at all) or ``"self_only"`` (positions only in self-attention);
+``"rotary"`` keeps the disentanglement with LightGlue's encoding instead of the MLP: learnable
+Fourier features rotate the queries and keys of self-attention (relative positions, never in
+the values, none in cross-attention), so a LightGlue warm start copies its positional encoder
+too and the blocks start as LightGlue's (:mod:`adapt.models.warm_start`);
 ``guidance`` ``"dino"`` or ``"none"`` (full cross-attention, no DINOv2 input); ``guide_ratio``;
 ``guide_intra``.
 
@@ -37,6 +41,7 @@ from torch import Tensor, nn
 
 from adapt.models.attention import (
     GNNBlock,
+    RotaryPositions,
     SelectionPair,
     prepare_selection,
     topk_selection,
@@ -62,7 +67,7 @@ class OmniGlue(BaseMatcher):
         "n_layers": None,
         "heads": None,
         "input_dim": 128,  # local descriptor width (ALIKED/DISK 128, SuperPoint 256)
-        "pos_embed": "guided",  # "guided" | "none" | "self_only"
+        "pos_embed": "guided",  # "guided" | "none" | "self_only" | "rotary"
         "guidance": "dino",  # "dino" | "none"
         "guide_ratio": 0.5,  # kept fraction of the other image's keypoints
         "guide_intra": False,  # DINOv2 guidance on the intra-image graph too
@@ -78,7 +83,7 @@ class OmniGlue(BaseMatcher):
         super().__init__(conf)
         c = self.conf
         for key, choices in (
-            ("pos_embed", ("guided", "none", "self_only")),
+            ("pos_embed", ("guided", "none", "self_only", "rotary")),
             ("guidance", ("dino", "none")),
             ("guide_impl", ("gather", "dense")),
         ):
@@ -92,7 +97,11 @@ class OmniGlue(BaseMatcher):
         if c["guidance"] == "dino":
             self.required_inputs += ["dino0", "dino1"]
         self.input_proj = nn.Linear(c["input_dim"], dim)
-        self.pos_encoder = MLP([2, 32, 64, 128, 256, dim]) if c["pos_embed"] != "none" else None
+        self.pos_encoder: nn.Module | None = None
+        if c["pos_embed"] == "rotary":
+            self.pos_encoder = RotaryPositions(dim // heads)
+        elif c["pos_embed"] != "none":
+            self.pos_encoder = MLP([2, 32, 64, 128, 256, dim])
         self.layers = nn.ModuleList(
             [GNNBlock(dim, heads, c["mlp_activation"]) for _ in range(n_layers)]
         )
@@ -121,7 +130,8 @@ class OmniGlue(BaseMatcher):
     def encode(
         self, data: dict[str, Tensor]
     ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
-        """Projected descriptors (B x N x dim) and positional features (B x N x dim or None)."""
+        """Projected descriptors (B x N x dim) and positional features (B x N x dim, or the
+        2 x B x N x head_dim rotary encoding, or None)."""
         for i in "01":
             if data[f"descriptors{i}"].shape[-1] != self.conf["input_dim"]:
                 raise ValueError(
@@ -139,11 +149,14 @@ class OmniGlue(BaseMatcher):
     def _forward(self, data: dict[str, Tensor]) -> dict[str, Any]:
         mask0, mask1 = data["mask0"], data["mask1"]
         d0, d1, p0, p1 = self.encode(data)
-        pos_self = (p0, p1)
+        rotary = self.conf["pos_embed"] == "rotary"
+        pos_self = (None, None) if rotary else (p0, p1)
         pos_cross = (p0, p1) if self.conf["pos_embed"] == "guided" else (None, None)
+        rot = (p0, p1) if rotary else (None, None)
         sel_self, sel_cross = self.selections(data)
         impl = self.conf["guide_impl"]
         for layer in self.layers:
-            d0, d1 = layer(d0, d1, mask0, mask1, pos_self, pos_cross, sel_self, sel_cross, impl)
+            d0, d1 = layer(d0, d1, mask0, mask1, pos_self, pos_cross, sel_self, sel_cross, impl,
+                           rot)  # fmt: skip
         log_assignment = self.head(d0, d1, mask0, mask1)
         return match_outputs(log_assignment, self.conf["filter_threshold"], mask0, mask1)

@@ -18,7 +18,10 @@ block ``i``:
 What LightGlue has no counterpart for keeps its initialisation: OG's positional encoder and SG's
 keypoint encoder (LightGlue encodes positions by rotary embedding inside self-attention) have
 their last layer zeroed, so the copied layers first see the descriptors alone and learn to use
-positions; the dustbin score starts at its default. The dual-softmax assignment and the
+positions; the dustbin score starts at its default. OG with ``pos_embed: rotary`` encodes
+positions as LightGlue does, so its ``posenc`` is copied too and every block computes what
+LightGlue's does; only the head differs (Sinkhorn with a dustbin instead of LightGlue's dual
+softmax and matchability). The dual-softmax assignment and the
 confidence heads of LightGlue are not used.
 """
 
@@ -30,6 +33,7 @@ import torch
 from torch import Tensor, nn
 
 from adapt.core.weights import bundled_weight
+from adapt.models.attention import RotaryPositions
 from adapt.models.lightglue import FEATURES, map_lightglue_state_dict
 from synth.config import ConfigError
 
@@ -141,7 +145,11 @@ def warm_start_from_lightglue(model: nn.Module, state: dict[str, Tensor]) -> lis
     )
     copied.append("head.final_proj")
     encoder = getattr(model, "pos_encoder", None) or getattr(model, "kenc", None)
-    if encoder is not None:
+    if isinstance(encoder, RotaryPositions):  # LightGlue's own positional encoder
+        with torch.no_grad():
+            encoder.Wr.weight.copy_(state["posenc.Wr.weight"])
+        copied.append("pos_encoder")
+    elif encoder is not None:
         with torch.no_grad():
             encoder[-1].weight.zero_()
             encoder[-1].bias.zero_()
