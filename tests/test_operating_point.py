@@ -250,8 +250,13 @@ def test_model_origin_names_guidance_features_and_initialisation():
     card = checkpoint_card(BASE_DIR / "omniglue")
     origin = model_origin(card, "omniglue", card["features"], card["guidance"])
     assert origin["guidance"] == "no DINOv2" and origin["features"] == "ALIKED-n16"
+    assert origin["init"] == "pretrained from LightGlue-ALIKED (sh100 50 steps)"
+    assert origin["positions"] == "rotary positions"
+    assert model_title("OmniGlue", origin).startswith("OmniGlue (no DINOv2, rotary positions, ")
+    card = checkpoint_card(BASE_DIR / "superglue")
+    origin = model_origin(card, "superglue", card["features"], card["guidance"])
     assert origin["init"].startswith("pretrained from LightGlue-ALIKED (sh100 200 + ")
-    assert model_title("OmniGlue", origin).startswith("OmniGlue (no DINOv2, ALIKED-n16, ")
+    assert model_title("SuperGlue", origin).startswith("SuperGlue (no DINOv2, ALIKED-n16, ")
     tuned = {
         "kind": "finetune",
         "base": {"kind": "checkpoint", "path": "checkpoints/base/omniglue/best.safetensors"},

@@ -174,7 +174,8 @@ def model_origin(card: Mapping[str, Any] | None, matcher: str, features: Mapping
     """What a model is, in words for tables and listings: ``guidance`` (``DINOv2 <model>`` or
     ``no DINOv2``), ``features`` (the local extractor, e.g. ``ALIKED-n16``) and ``init``
     (where its weights come from: LightGlue's bundled ones, a pretraining warm-started from
-    LightGlue or from scratch, or a fine-tune of a named base)."""
+    LightGlue or from scratch, or a fine-tune of a named base); ``positions`` too where an
+    OmniGlue encodes them as LightGlue does (``pos_embed: rotary``)."""
     ex = features.get("extractor") or {}
     local = str(ex.get("model") or ex.get("name") or "?")
     local = local.upper() if local.lower() in ("sift", "disk") else local
@@ -199,7 +200,10 @@ def model_origin(card: Mapping[str, Any] | None, matcher: str, features: Mapping
     mix = card.get("interpolation")
     if mix:  # adapt interpolate: the weights lie alpha of the way from the start to these
         init += f"; weights {float(mix['alpha']):g} of the way from its start"
-    return {"guidance": words, "features": local, "init": init}
+    origin = {"guidance": words, "features": local, "init": init}
+    if ((card.get("matcher") or {}).get("conf") or {}).get("pos_embed") == "rotary":
+        origin["positions"] = "rotary positions"  # not the paper's position MLP
+    return origin
 
 
 #: How a matcher or baseline is named in tables and listings.
@@ -229,7 +233,9 @@ def model_title(matcher_label: str, origin: Mapping[str, str] | None) -> str:
     """``OmniGlue (no DINOv2, ALIKED-n16, pretrained from LightGlue-ALIKED)``."""
     if not origin:
         return matcher_label
-    return f"{matcher_label} ({origin['guidance']}, {origin['features']}, {origin['init']})"
+    positions = f"{origin['positions']}, " if origin.get("positions") else ""
+    return (f"{matcher_label} ({origin['guidance']}, {positions}{origin['features']}, "
+            f"{origin['init']})")  # fmt: skip
 
 
 @dataclass
