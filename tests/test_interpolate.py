@@ -102,6 +102,7 @@ def test_shipped_base_mixes_with_its_warm_start(tmp_path):
         torch.testing.assert_close(a1[k], base[k])
     card = json.loads((tmp_path / "a0" / "card.json").read_text())
     assert card["interpolation"]["start"]["kind"] == "warm-start"
+    assert card["interpolation"]["dtype"] == "float16"
 
 
 def test_explicit_start_of_another_matcher_is_refused(tmp_path):

@@ -296,7 +296,9 @@ def test_shipped_base_loads_strictly(name):
     card = checkpoint_card(folder)
     assert card["matcher"]["name"] == name and card["guidance"] == "none"
     assert card["features"]["extractor"]["name"] == "aliked" and card["steps"] > 0
-    assert card["export"]["dtype"] == "float16" and card["total_steps"] >= card["steps"]
+    # an exported stage, or a mix of one with its start (adapt interpolate), in float16
+    stored = card.get("interpolation") or card["export"]
+    assert stored["dtype"] == "float16" and card["total_steps"] >= card["steps"]
     # every stage's data is recorded, and none is a target domain (no mesh folder of scans)
     sources = [st["source"] for st in card["stages"]]
     assert set(sources) <= {"homography", "scenes", "megadepth"} and sources
@@ -437,6 +439,7 @@ def test_export_of_a_validated_step_kept_by_keep_validated(tmp_path):
     ecard = json.loads((tmp_path / "base" / "card.json").read_text())
     assert ecard["export"]["which"] == "step:200" and ecard["export"]["step"] == 200
     assert ecard["stages"][-1]["steps"] == 200 and ecard["total_steps"] == 200
+    assert ecard["steps"] == 200  # the weights' steps, not the run's 400
     with pytest.raises(
         ValueError, match="kept no weights of step 300; its validated steps: 200, 400"
     ):

@@ -193,6 +193,10 @@ def interpolate_checkpoint(
         # stored in the trained file's dtypes (the shipped bases are float16)
         stored = {k: v.dtype for k, v in load_file(str(weights)).items()}
         state = {k: v.to(stored.get(k, v.dtype)) for k, v in model.state_dict().items()}
+        floats = {
+            str(v.dtype).removeprefix("torch.") for v in state.values() if v.is_floating_point()
+        }
+        entry["dtype"] = "/".join(sorted(floats))
         save_weights(out / "best.safetensors", state, {"kind": "interpolated"})
         write_card(out, new_card)
     return entry

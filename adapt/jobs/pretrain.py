@@ -722,6 +722,7 @@ def export_checkpoint(
     stages = list(card.get("history") or []) + [_stage_summary(card, sha256_file(src))]
     if step is not None:  # weights of an earlier step than the run's last had that many steps
         stages[-1]["steps"] = step
+        card["steps"] = step
     card["stages"] = [{k: v for k, v in st.items() if k != "data"} for st in stages]
     card["total_steps"] = sum(int(st["steps"] or 0) for st in stages)
     card["total_train_s"] = round(sum(float(st["elapsed_s"] or 0) for st in stages), 1)
