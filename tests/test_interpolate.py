@@ -109,7 +109,7 @@ def test_explicit_start_of_another_matcher_is_refused(tmp_path):
     if not (BASE_OMNIGLUE / "best.safetensors").is_file():
         pytest.skip("no shipped OmniGlue base")
     tuned = lightglue_finetune(tmp_path / "tuned")
-    with pytest.raises(CheckpointMismatch, match="omniglue checkpoint"):
+    with pytest.raises(CheckpointMismatch, match="checkpoint of omniglue"):
         interpolate_checkpoint(tuned, tmp_path / "mix", 0.5, start=BASE_OMNIGLUE)
 
 
@@ -125,3 +125,10 @@ def test_cli_checks_alpha_and_output(tmp_path, capsys):
     assert main(["interpolate", str(tuned), "--alpha", "0.25", "--out", str(tmp_path / "m")]) == 2
     assert main(["interpolate", str(tuned), "--alpha", "0.5", "--out", str(tuned / "x")]) == 2
     assert "checkpoint folder" in capsys.readouterr().err
+    # a card or a missing start is named as what it is, not read as weights
+    card = str(tuned / "card.json")
+    assert main(["interpolate", card, "--alpha", "0.5", "--out", str(tmp_path / "c")]) == 2
+    assert f"the checkpoint {card} is no weights file" in capsys.readouterr().err
+    args = ["interpolate", str(tuned), "--alpha", "0.5", "--out", str(tmp_path / "d")]
+    assert main([*args, "--start", str(tmp_path / "gone")]) == 2
+    assert "--start" in capsys.readouterr().err and not (tmp_path / "d").exists()

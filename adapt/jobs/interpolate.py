@@ -130,8 +130,8 @@ def explicit_start(card: dict[str, Any], start: str | Path) -> tuple[dict[str, T
     theirs = checkpoint_card(start)
     if theirs["matcher"]["name"] != card["matcher"]["name"]:
         raise CheckpointMismatch(
-            f"--start {start} is a {theirs['matcher']['name']} checkpoint, the checkpoint to mix "
-            f"is {card['matcher']['name']}; pass a start of the same matcher"
+            f"--start {start} is a checkpoint of {theirs['matcher']['name']}, the checkpoint to "
+            f"mix one of {card['matcher']['name']}; pass a start of the same matcher"
         )
     check_base_features(start, theirs, card.get("features") or {})
     weights = checkpoint_weights(start)
@@ -159,6 +159,16 @@ def interpolate_checkpoint(
     """
     if not (isinstance(alpha, (int, float)) and math.isfinite(alpha) and 0 <= alpha <= 1):
         raise ConfigError(f"--alpha {alpha}: give the trained weights' share in [0, 1], e.g. 0.5")
+    for what, path in (("the checkpoint", ckpt), ("--start", start)):
+        if path is None:
+            continue
+        p = Path(path)
+        if not p.exists():
+            raise InterpolateError(f"{what} {path} does not exist; pass a checkpoint folder "
+                                   "(best.safetensors + card.json)")  # fmt: skip
+        if p.is_file() and p.suffix != ".safetensors":
+            raise InterpolateError(f"{what} {path} is no weights file; pass its checkpoint "
+                                   f"folder ({p.parent})")  # fmt: skip
     card = checkpoint_card(ckpt)
     weights = checkpoint_weights(ckpt, which)
     out = check_output_dir(out, "--out")
