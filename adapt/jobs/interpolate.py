@@ -30,7 +30,6 @@ import math
 from pathlib import Path
 from typing import Any
 
-import torch
 from safetensors.torch import load_file
 from torch import Tensor
 
@@ -45,7 +44,6 @@ from adapt.training.checkpoint_folder import (
 )
 from adapt.training.lock import run_lock
 from adapt.training.optim import interpolate_weights
-from adapt.training.seeding import derive_seed
 from synth.config import ConfigError
 from synth.outputs import check_not_owned, check_output_dir
 
@@ -72,25 +70,22 @@ def implied_start(card: dict[str, Any], ckpt: str | Path) -> tuple[dict[str, Ten
         if base.get("kind") == "pretrained" and name == "lightglue":
             from adapt.models import get_matcher
 
-            _check_sha(base, ckpt)
+            entry = {"kind": "pretrained", **_checked_base(base, ckpt)}
             model = get_matcher("lightglue", {**conf, "pretrained": True, "weights": base["path"]})
-            return model.state_dict(), {"kind": "pretrained", **_file_entry(base["path"])}
+            return model.state_dict(), entry
         if base.get("kind") == "checkpoint":
-            _check_sha(base, ckpt)
-            state = _load_state(card, base["path"])
-            return state, {"kind": "checkpoint", **_file_entry(base["path"])}
+            entry = {"kind": "checkpoint", **_checked_base(base, ckpt)}
+            return _load_state(card, base["path"]), entry
         raise InterpolateError(
             f"{ckpt}: its card's base is {base.get('kind') or 'unrecorded'}; pass --start CKPT"
         )
     init = (card.get("recipe") or {}).get("init") or {}
     if kind == "pretrain" and init.get("source") == "lightglue":
-        from adapt.models import get_matcher
+        from adapt.jobs.pretrain import initial_matcher
         from adapt.models.warm_start import lightglue_state, warm_start_from_lightglue
 
         seed = int(((card.get("recipe") or {}).get("train") or {}).get("seed", 0))
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(derive_seed(17, seed))
-            model = get_matcher(name, conf)
+        model = initial_matcher(name, conf, seed)
         feats = card["features"]["extractor"]["name"]
         warm_start_from_lightglue(model, lightglue_state(feats, init.get("weights")))
         entry = {"kind": "warm-start", "from": f"lightglue-{feats}", "seed": seed,
@@ -106,17 +101,21 @@ def _file_entry(path: str | Path) -> dict[str, str]:
     return {"path": str(path), "sha256": sha256_file(path)}
 
 
-def _check_sha(base: dict[str, Any], ckpt: str | Path) -> None:
+def _checked_base(base: dict[str, Any], ckpt: str | Path) -> dict[str, str]:
+    """The ``path`` / ``sha256`` entry of the card's base, after checking that the file is
+    there and is the one the fine-tune started from."""
     path = Path(str(base.get("path")))
     if not path.is_file():
         raise InterpolateError(
             f"{ckpt}: the base it was trained from, {path}, is not here; pass it as --start CKPT"
         )
-    if base.get("sha256") and sha256_file(path) != base["sha256"]:
+    entry = _file_entry(path)
+    if base.get("sha256") and entry["sha256"] != base["sha256"]:
         raise InterpolateError(
             f"{ckpt}: its base {path} changed since the fine-tune (sha256 differs from the "
             "card's); pass the base it was trained from as --start CKPT"
         )
+    return entry
 
 
 def _load_state(card: dict[str, Any], weights: str | Path) -> dict[str, Tensor]:
@@ -183,8 +182,8 @@ def interpolate_checkpoint(
         mixed = interpolate_weights(start_state, end_state, float(alpha))
     except ValueError as e:  # keys or shapes differ: not the start of these weights
         raise InterpolateError(f"{ckpt} cannot be mixed with its start: {e}") from e
-    floats = [k for k, v in end_state.items() if v.is_floating_point()]
-    distance = math.sqrt(sum(float(((end_state[k] - start_state[k]) ** 2).sum()) for k in floats))
+    moved = [k for k, v in end_state.items() if v.is_floating_point()]
+    distance = math.sqrt(sum(float(((end_state[k] - start_state[k]) ** 2).sum()) for k in moved))
     entry = {
         "alpha": float(alpha),
         "start": start_entry,
@@ -203,10 +202,10 @@ def interpolate_checkpoint(
         # stored in the trained file's dtypes (the shipped bases are float16)
         stored = {k: v.dtype for k, v in load_file(str(weights)).items()}
         state = {k: v.to(stored.get(k, v.dtype)) for k, v in model.state_dict().items()}
-        floats = {
+        dtypes = {
             str(v.dtype).removeprefix("torch.") for v in state.values() if v.is_floating_point()
         }
-        entry["dtype"] = "/".join(sorted(floats))
+        entry["dtype"] = "/".join(sorted(dtypes))
         save_weights(out / "best.safetensors", state, {"kind": "interpolated"})
         write_card(out, new_card)
     return entry

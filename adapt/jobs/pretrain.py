@@ -455,10 +455,7 @@ class PretrainJob:
             raise PretrainError(
                 f"{self.out} already holds a run; pass --resume or choose another --out"
             )
-        # the initial weights are a function of train.seed (the engine seeds only later)
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(derive_seed(17, int(conf["train"]["seed"])))
-            self.model = get_matcher(name, mc)
+        self.model = initial_matcher(name, mc, int(conf["train"]["seed"]))
         self.history: list[dict[str, Any]] = []
         if base is not None:
             self.base_entry = load_base(self.model, name, base, conf["features"])
@@ -563,6 +560,15 @@ class PretrainJob:
             train_conf, self.model, self.train_pairs, collate, self.out, validate, self.card()
         )
         return trainer.fit(resume=self.resume)
+
+
+def initial_matcher(name: str, conf: dict[str, Any], seed: int) -> Any:
+    """The matcher a pretraining starts from before any warm start or base: its initial weights
+    are a function of ``train.seed`` alone (the engine seeds only later), so that they can be
+    rebuilt (``adapt interpolate`` mixes a base with its warm start)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(derive_seed(17, seed))
+        return get_matcher(name, conf)
 
 
 def validation_photos(photos: Mapping[str, Any], features: Any) -> Any:
