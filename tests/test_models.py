@@ -314,6 +314,11 @@ def test_positions_never_reach_values():
     torch.testing.assert_close(a, b)
 
 
+def test_rotary_positions_need_an_even_head_width():
+    with pytest.raises(ConfigError, match="even head width"):
+        get_matcher("omniglue", {**TINY, "dim": 36, "heads": 4, "pos_embed": "rotary"})
+
+
 def test_pos_embed_none_ignores_positions():
     torch.manual_seed(0)
     model = get_matcher("omniglue", {**TINY, "pos_embed": "none"}).eval()

@@ -99,6 +99,10 @@ class OmniGlue(BaseMatcher):
         self.input_proj = nn.Linear(c["input_dim"], dim)
         self.pos_encoder: nn.Module | None = None
         if c["pos_embed"] == "rotary":
+            if (dim // heads) % 2:
+                raise ConfigError(
+                    f"pos_embed: rotary needs an even head width, got dim {dim} / heads {heads}"
+                )
             self.pos_encoder = RotaryPositions(dim // heads)
         elif c["pos_embed"] != "none":
             self.pos_encoder = MLP([2, 32, 64, 128, 256, dim])
