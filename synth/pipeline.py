@@ -25,6 +25,7 @@ from synth import dataset as ds
 from synth.cameras import CameraPair, CameraSampler, parse_baseline
 from synth.config import Check, check_values, merge, prefixed
 from synth.effects import CameraEffects
+from synth.ground import GroundSampler, ground_record
 from synth.gt import correspondence_field
 from synth.meshes import LoadedMesh, MeshError, MeshRecord, load_mesh, scan_meshes
 from synth.outputs import check_output_dir, write_failure
@@ -41,6 +42,7 @@ DEFAULT_RENDER_CONF = {
     "camera": CameraSampler.default_conf,
     "lighting": LightingSampler.default_conf,
     "background": BackgroundSampler.default_conf,
+    "ground": GroundSampler.default_conf,
     "effects": CameraEffects.default_conf,
     # A pair is resampled while fewer view-0 pixels than this are visible in view 1.
     "min_correspondences": 2000,
@@ -61,6 +63,7 @@ RENDER_CHECKS = {
     **prefixed("camera.", CameraSampler.conf_checks),
     **prefixed("lighting.", LightingSampler.conf_checks),
     **prefixed("background.", BackgroundSampler.conf_checks),
+    **prefixed("ground.", GroundSampler.conf_checks),
     **prefixed("effects.", CameraEffects.conf_checks),
 }
 
@@ -103,6 +106,10 @@ def drop_legacy_render_values(conf: Mapping[str, Any]) -> dict[str, Any]:
         float(e.get("prob", 0)) > 0 for e in effects.values() if isinstance(e, Mapping)
     ):
         out.pop("effects")
+    # likewise a ground that is never drawn
+    ground = out.get("ground")
+    if isinstance(ground, Mapping) and not float(ground.get("prob", 0)) > 0:
+        out.pop("ground")
     return out
 
 
@@ -208,6 +215,7 @@ class PairRenderer:
         self.cameras = CameraSampler(conf["camera"])
         self.lighting = LightingSampler(conf["lighting"])
         self.backgrounds = BackgroundSampler(conf["background"])
+        self.ground = GroundSampler(conf.get("ground"))
         self.effects = CameraEffects(conf.get("effects"))
         cam = conf["camera"]
         self.renderer = Renderer(cam["width"], cam["height"], platform=conf["platform"])
@@ -245,7 +253,7 @@ class PairRenderer:
         best, attempts = -1, 0
         while attempts < self.conf["max_attempts"]:
             attempts += 1
-            pair, views, n = self._sample_views(rng, loaded, record.mesh_id, timings)
+            pair, views, n, ground = self._sample_views(rng, loaded, record.mesh_id, timings)
             best = max(best, n)
             if n >= self.conf["min_correspondences"]:
                 break
@@ -285,6 +293,7 @@ class PairRenderer:
             n_correspondences=n,
             attempts=attempts,
             background=self.conf["background"]["kind"],
+            extra=ground_record(ground),
         )
         if not self._info_written:  # before the first pair.json: a finished pair is described
             ds.write_dataset_info(self.out, self.identity)
@@ -301,14 +310,20 @@ class PairRenderer:
 
     def _sample_views(
         self, rng: np.random.Generator, loaded: LoadedMesh, key: str, timings: dict
-    ) -> tuple[CameraPair, list, int]:
-        """Draw a camera pair, render both views; return them with their overlap in pixels."""
+    ) -> tuple[CameraPair, list, int, Any]:
+        """Draw a camera pair (and its ground), render both views; return them with their
+        overlap in object pixels and the ground (None without one)."""
         pair = self.cameras.sample(rng)
+        ground = None
+        if self.ground.enabled:
+            t = time.perf_counter()
+            ground = self.ground.sample(rng, loaded.mesh, key, (pair.cam0, pair.cam1))
+            timings["ground"] += time.perf_counter() - t
         views = []
         for cam in (pair.cam0, pair.cam1):
             lighting = self.lighting.sample(rng, cam)
             t = time.perf_counter()
-            out = self.renderer.render(loaded.mesh, key, cam, lighting)
+            out = self.renderer.render(loaded.mesh, key, cam, lighting, ground)
             timings["render"] += time.perf_counter() - t
             background = self.backgrounds.sample(rng, cam.height, cam.width)
             views.append((over_background(out, background), out))
@@ -317,7 +332,8 @@ class PairRenderer:
             views[0][1].depth, pair.cam0.K, views[1][1].depth, pair.cam1.K, pair.T_1_0
         )
         timings["gt"] += time.perf_counter() - t
-        return pair, views, int(valid.sum())
+        # the object's overlap: a ground would meet the minimum with no object in common
+        return pair, views, int((valid & views[0][1].mask).sum()), ground
 
 
 # Worker-process state: one PairRenderer per process, built by the pool initializer, or the

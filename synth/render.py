@@ -224,6 +224,60 @@ class LightingSampler:
 
 
 # ---------------------------------------------------------------------------------------------
+# Ground
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class GroundPlane:
+    """A horizontal textured square in the object's frame (scene units, world +z up).
+
+    Attributes:
+        height: z of the plane (the object's lowest vertex).
+        half_extent: half the side of the square, centred under the origin.
+        texture: (S, S, 3) uint8, row 0 at world +y, column 0 at world -x (as seen from above).
+        roughness: the material's roughness in [0, 1] (1: matte, lower: glossier highlights).
+        key: identifies the texture, so a renderer reuses one upload for both views of a pair.
+    """
+
+    height: float
+    half_extent: float
+    texture: np.ndarray
+    roughness: float = 0.9
+    key: str = ""
+
+    def corners(self) -> np.ndarray:
+        """(4, 3) world corners, counter-clockwise seen from above (the front face is up)."""
+        h, z = self.half_extent, self.height
+        return np.array([[-h, -h, z], [h, -h, z], [h, h, z], [-h, h, z]], dtype=np.float64)
+
+    def elevation_deg(self, camera_center: np.ndarray) -> float:
+        """Elevation of a camera centre above the plane, seen from the point under the origin."""
+        c = np.asarray(camera_center, dtype=np.float64)
+        return math.degrees(math.atan2(c[2] - self.height, math.hypot(c[0], c[1])))
+
+    def depth(self, camera: Camera) -> np.ndarray:
+        """(H, W) float32 camera z of the plane at each pixel centre, 0 where the ray misses the
+        square or meets it behind the camera."""
+        T = invert_pose(camera.T_world_cam)  # world -> camera
+        n_cam = T[:3, :3] @ np.array([0.0, 0.0, 1.0])
+        d_cam = float(n_cam @ (T[:3, :3] @ np.array([0.0, 0.0, self.height]) + T[:3, 3]))
+        v, u = np.mgrid[0 : camera.height, 0 : camera.width].astype(np.float64)
+        K = np.asarray(camera.K, dtype=np.float64)
+        rays = np.linalg.solve(K, np.stack([u.ravel(), v.ravel(), np.ones(u.size)]))  # 3 x HW
+        denom = n_cam @ rays
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = np.where(np.abs(denom) > 1e-12, d_cam / denom, 0.0)
+        world = camera.T_world_cam[:3, :3] @ (rays * z) + camera.T_world_cam[:3, 3:4]
+        inside = (
+            (z > 0)
+            & (np.abs(world[0]) <= self.half_extent)
+            & (np.abs(world[1]) <= self.half_extent)
+        )
+        return np.where(inside, z, 0.0).reshape(camera.height, camera.width).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------
 # Renderer
 # ---------------------------------------------------------------------------------------------
 
@@ -233,12 +287,14 @@ class RenderOutput:
     """One rendered view.
 
     Attributes:
-        rgb: (H, W, 3) uint8, object over black.
-        depth: (H, W) float32 camera z at pixel centres (scene units), 0 where there is no surface.
-        mask: (H, W) bool object pixels (``depth > 0``).
-        coverage: (H, W) float32 in [0, 1], the share of each pixel the object covers where the
-            colour is antialiased (EGL's multisampled pass: ``rgb`` is then the object's colour
-            times its coverage over black); None where it is not (OSMesa: ``mask`` is exact).
+        rgb: (H, W, 3) uint8, object (and ground, where the view has one) over black.
+        depth: (H, W) float32 camera z at pixel centres (scene units), 0 where there is no surface
+            (the ground is a surface).
+        mask: (H, W) bool object pixels (``depth > 0`` off the ground).
+        coverage: (H, W) float32 in [0, 1], the share of each pixel the object and ground cover
+            where the colour is antialiased (EGL's multisampled pass: ``rgb`` is then their
+            colour times the coverage over black); None where it is not (OSMesa: ``mask`` is
+            exact).
     """
 
     rgb: np.ndarray
@@ -390,12 +446,13 @@ class Renderer:
         self._camera_node = self._scene.add(self._camera, pose=np.eye(4))
         self._light_nodes: list[Any] = []
         self._cache: OrderedDict[str, _CachedMesh] = OrderedDict()
+        self._ground: tuple[str, _CachedMesh] | None = None  # (ground key, its nodes)
         if self_check:
             self._self_check()
 
     # -- mesh cache ------------------------------------------------------------------------------
 
-    def _convert(self, mesh: trimesh.Trimesh) -> _CachedMesh:
+    def _convert(self, mesh: trimesh.Trimesh, roughness: float | None = None) -> _CachedMesh:
         pyrender = self._pyrender
         # Face colours cannot be interpolated; such meshes are drawn with flat normals.
         smooth = getattr(mesh.visual, "kind", None) != "face"
@@ -410,6 +467,8 @@ class Renderer:
             prim.material.alphaMode = "OPAQUE"
             if diffuse and getattr(mesh.visual, "kind", None) == "texture":
                 prim.material.metallicFactor = 0.0
+            if roughness is not None:
+                prim.material.roughnessFactor = float(roughness)
         node = self._scene.add(pmesh)
         depth_node = None
         if self.separate_depth_pass:
@@ -428,12 +487,14 @@ class Renderer:
         signature = (len(mesh.vertices), len(mesh.faces))
         return _CachedMesh(node, depth_node, center, radius, signature)
 
-    def _evict(self, key: str) -> None:
-        entry = self._cache.pop(key)
+    def _remove(self, entry: _CachedMesh) -> None:
         # Removing a node frees its buffers and textures at the next render.
         self._scene.remove_node(entry.node)
         if entry.depth_node is not None:
             self._scene.remove_node(entry.depth_node)
+
+    def _evict(self, key: str) -> None:
+        self._remove(self._cache.pop(key))
 
     def _get(self, mesh: trimesh.Trimesh, key: str) -> _CachedMesh:
         entry = self._cache.get(key)
@@ -448,9 +509,31 @@ class Renderer:
         self._cache.move_to_end(key)
         return entry
 
+    def _ground_entry(self, ground: GroundPlane | None) -> _CachedMesh | None:
+        """The uploaded nodes of ``ground``, kept while views share its key (both views of a
+        pair); a previous ground is removed."""
+        if self._ground is not None and (
+            ground is None or not ground.key or ground.key != self._ground[0]
+        ):
+            self._remove(self._ground[1])
+            self._ground = None
+        if ground is None:
+            return None
+        if self._ground is None:
+            from PIL import Image
+
+            uv = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+            visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(ground.texture))
+            quad = trimesh.Trimesh(ground.corners(), [[0, 1, 2], [0, 2, 3]], visual=visual,
+                                   process=False)  # fmt: skip
+            self._ground = (ground.key, self._convert(quad, roughness=ground.roughness))
+        return self._ground[1]
+
     # -- per view state --------------------------------------------------------------------------
 
-    def _set_camera(self, camera: Camera, center: np.ndarray, radius: float) -> None:
+    def _set_camera(
+        self, camera: Camera, center: np.ndarray, radius: float, ground: GroundPlane | None = None
+    ) -> None:
         K = np.asarray(camera.K, dtype=np.float64)
         if abs(K[0, 1]) > 1e-12:
             raise ValueError("pyrender cannot render a camera with skew (K[0, 1] != 0)")
@@ -462,7 +545,19 @@ class Renderer:
         z_center = float((invert_pose(camera.T_world_cam) @ np.append(center, 1.0))[2])
         margin = 1e-3 * radius
         far = max(z_center + radius + margin, 2.0 * margin)
-        near = max(z_center - radius - margin, 1e-4 * far)
+        near = z_center - radius - margin
+        if ground is not None:
+            corners_cam = invert_pose(camera.T_world_cam) @ np.c_[ground.corners(), np.ones(4)].T
+            far = max(far, float(corners_cam[2].max()) + margin)
+            # A visible ground point is at least the camera's height above the ground away,
+            # and its z is that distance times the cosine of its ray's angle to the axis.
+            w, h = camera.width - 1, camera.height - 1
+            corner_px = np.array([[0, 0, 1], [w, 0, 1], [0, h, 1], [w, h, 1]], dtype=np.float64)
+            rays = np.linalg.solve(K, corner_px.T)
+            cos_edge = float((1.0 / np.linalg.norm(rays, axis=0)).min())
+            height = abs(float(camera.T_world_cam[2, 3]) - ground.height)
+            near = min(near, 0.99 * height * cos_edge)
+        near = max(near, 1e-4 * far)
         cam.znear = min(cam.znear, near)  # pyrender checks znear < zfar on every assignment
         cam.zfar = far
         cam.znear = near
@@ -488,20 +583,27 @@ class Renderer:
             name = f"light-{len(self._light_nodes):03d}"  # the order _ordered_light_scene sorts by
             self._light_nodes.append(self._scene.add(obj, name=name, pose=pose))
 
-    def _show_only(self, node: Any) -> None:
-        for entry in self._cache.values():
+    def _show_only(self, *nodes: Any) -> None:
+        entries = list(self._cache.values()) + ([self._ground[1]] if self._ground else [])
+        for entry in entries:
             entry.node.mesh.is_visible = False
             if entry.depth_node is not None:
                 entry.depth_node.mesh.is_visible = False
-        node.mesh.is_visible = True
+        for node in nodes:
+            node.mesh.is_visible = True
 
     def _render_entry(
-        self, entry: _CachedMesh, camera: Camera, lighting: Lighting | None
+        self,
+        entry: _CachedMesh,
+        camera: Camera,
+        lighting: Lighting | None,
+        ground: GroundPlane | None = None,
     ) -> RenderOutput:
         flags = self._pyrender.RenderFlags
-        self._set_camera(camera, entry.center, entry.radius)
+        floor = self._ground_entry(ground)
+        self._set_camera(camera, entry.center, entry.radius, ground)
         self._set_lights(lighting or default_lighting(), camera)
-        self._show_only(entry.node)
+        self._show_only(entry.node, *([floor.node] if floor else []))
         # A multisampled pass (a depth node exists for it) blends the silhouette with the clear
         # colour; its alpha is the coverage that composites it over a background without a rim.
         msaa = entry.depth_node is not None
@@ -512,13 +614,20 @@ class Renderer:
             coverage = np.ascontiguousarray(rgb[..., 3], dtype=np.float32) / 255.0
             rgb = rgb[..., :3]
         if msaa:
-            self._show_only(entry.depth_node)
+            depth_nodes = [entry.depth_node] + ([floor.depth_node] if floor else [])
+            self._show_only(*depth_nodes)
             _, depth = self._offscreen.render(
-                self._scene, flags.SEG, seg_node_map={entry.depth_node: (255, 255, 255)}
+                self._scene, flags.SEG, seg_node_map={n: (255, 255, 255) for n in depth_nodes}
             )
         depth = np.ascontiguousarray(depth, dtype=np.float32)
+        mask = depth > 0
+        if ground is not None:
+            # off the ground: nearer than the plane by more than the depth buffer's precision
+            # (about 1e-7 relative here; object points closer to the plane count as ground)
+            plane = ground.depth(camera)
+            mask &= (plane <= 0) | (depth < plane * (1.0 - 2e-5))
         return RenderOutput(
-            rgb=np.ascontiguousarray(rgb), depth=depth, mask=depth > 0, coverage=coverage
+            rgb=np.ascontiguousarray(rgb), depth=depth, mask=mask, coverage=coverage
         )
 
     def _self_check(self) -> None:
@@ -555,9 +664,7 @@ class Renderer:
             pose[:3, 3] = -p0
             out = self._render_entry(entry, Camera(K, pose, W, H), None)
         finally:
-            self._scene.remove_node(entry.node)
-            if entry.depth_node is not None:
-                self._scene.remove_node(entry.depth_node)
+            self._remove(entry)
         v, u = np.mgrid[0:H, 0:W].astype(np.float64)
         rays = np.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, np.ones_like(u)], axis=-1)
         z = (n @ p0) / (rays @ n)
@@ -586,6 +693,7 @@ class Renderer:
         mesh_key: str,
         camera: Camera,
         lighting: Lighting | None = None,
+        ground: GroundPlane | None = None,
     ) -> RenderOutput:
         """Render one view of a mesh normalised to bounding radius 1 around the origin.
 
@@ -594,13 +702,15 @@ class Renderer:
             mesh_key: cache key; views of the same key reuse the converted, uploaded mesh.
             camera: the view; its size must equal the renderer's.
             lighting: None for :func:`default_lighting`.
+            ground: a ground plane under the object (:mod:`synth.ground`), in the depth and the
+                colour but not the mask; views of one ground key reuse its upload.
         """
         if (camera.width, camera.height) != (self.width, self.height):
             raise ValueError(
                 f"camera is {camera.width}x{camera.height} but the renderer is "
                 f"{self.width}x{self.height}; use one Renderer per image size"
             )
-        return self._render_entry(self._get(mesh, mesh_key), camera, lighting)
+        return self._render_entry(self._get(mesh, mesh_key), camera, lighting, ground)
 
     def close(self) -> None:
         """Free the GL context and everything uploaded to it."""
@@ -608,6 +718,7 @@ class Renderer:
             self._offscreen.delete()
             self._offscreen = None
             self._cache.clear()
+            self._ground = None
 
     def __enter__(self) -> Renderer:
         return self
@@ -717,11 +828,12 @@ class BackgroundSampler:
 
 
 def over_background(view: RenderOutput, background: np.ndarray) -> np.ndarray:
-    """A rendered view over ``background`` ((H, W, 3) uint8): by its exact mask, or where its
-    colour is antialiased by its coverage (``rgb`` already holds colour x coverage), so the
-    silhouette blends into the background instead of keeping a dark rim from the black clear."""
+    """A rendered view over ``background`` ((H, W, 3) uint8): where it hit a surface (object or
+    ground), or where its colour is antialiased by its coverage (``rgb`` already holds colour x
+    coverage), so the silhouette blends into the background instead of keeping a dark rim from
+    the black clear."""
     if view.coverage is None:
-        return composite(view.rgb, view.mask, background)
+        return composite(view.rgb, view.depth > 0, background)
     if view.rgb.shape != background.shape:
         raise ValueError(f"shapes differ: rgb {view.rgb.shape}, background {background.shape}")
     rest = 1.0 - np.clip(view.coverage, 0.0, 1.0)[..., None]

@@ -325,3 +325,17 @@ def test_test_renders_are_clean_unless_eval_camera_effects(tmp_path):
     assert model_protocol(model, kept).hash() != model_protocol(model, clean).hash()
     with pytest.raises(Exception, match="camera_effects"):
         build_eval_config("quick", base + ["eval.camera_effects=3"])
+
+
+def test_test_renders_have_no_ground_unless_eval_ground(tmp_path):
+    """A ground plane (render.ground) augments training renders like the camera effects."""
+    from adapt.jobs.evaluate import build_eval_config, test_render_conf
+    from synth.pipeline import render_identity
+
+    base = [f"data.cache_dir={tmp_path}", "eval.match_threshold=0.02"]
+    clean = build_eval_config("quick", base)
+    grounded = build_eval_config("quick", base + ["render.ground.prob=0.5"])
+    assert render_identity(grounded["render"])["ground"]["prob"] == 0.5
+    assert render_identity(test_render_conf(grounded)) == render_identity(test_render_conf(clean))
+    kept = build_eval_config("quick", base + ["render.ground.prob=0.5", "eval.ground=true"])
+    assert render_identity(test_render_conf(kept))["ground"]["prob"] == 0.5

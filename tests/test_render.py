@@ -285,7 +285,8 @@ def test_composite():
 
 def test_an_antialiased_view_blends_into_its_background():
     """Where the colour is antialiased (EGL), rgb holds colour x coverage over black: over a
-    background the silhouette blends in (no dark rim); without coverage the mask decides."""
+    background the silhouette blends in (no dark rim); without coverage every pixel with a
+    surface (depth > 0: the object or a ground under it) is kept."""
     rgb = np.zeros((2, 3, 3), np.uint8)
     rgb[0] = 200  # fully covered
     rgb[1, 0] = 100  # half covered by a colour of 200
@@ -296,7 +297,9 @@ def test_an_antialiased_view_blends_into_its_background():
     bg = np.full((2, 3, 3), 60, np.uint8)
     out = over_background(view, bg)
     assert (out[0] == 200).all() and (out[1, 0] == 130).all() and (out[1, 1:] == 60).all()
-    exact = RenderOutput(rgb=rgb, depth=np.ones((2, 3), np.float32), mask=coverage > 0)
+    surface = (coverage > 0).astype(np.float32)
+    object_only = np.zeros((2, 3), bool)  # the covered pixels are ground, not object
+    exact = RenderOutput(rgb=rgb, depth=surface, mask=object_only)
     assert (over_background(exact, bg) == composite(rgb, coverage > 0, bg)).all()
 
 

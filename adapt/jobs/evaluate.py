@@ -509,14 +509,21 @@ def held_out_objects(
 
 def test_render_conf(conf: dict[str, Any]) -> dict[str, Any]:
     """The render settings of the test pairs: ``conf["render"]`` without its camera effects
-    unless ``eval.camera_effects`` (effects augment training and validation renders; the test
-    renders stay clean, so tables of recipes with and without effects score the same pairs)."""
+    unless ``eval.camera_effects`` and without its ground plane unless ``eval.ground`` (both
+    augment training and validation renders; the test renders stay clean, so tables of recipes
+    with and without them score the same pairs)."""
     from synth.effects import CameraEffects
+    from synth.ground import GroundSampler
 
     render = conf["render"]
-    if conf["eval"].get("camera_effects") or "effects" not in render:
-        return render
-    return {**render, "effects": copy.deepcopy(CameraEffects.default_conf)}
+    defaults = {"effects": CameraEffects.default_conf, "ground": GroundSampler.default_conf}
+    cleaned = {
+        key: copy.deepcopy(default)
+        for key, default in defaults.items()
+        if render.get(key, default) != default
+        and not conf["eval"].get("camera_effects" if key == "effects" else key)
+    }
+    return {**render, **cleaned} if cleaned else render
 
 
 def render_test_sets(

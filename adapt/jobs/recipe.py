@@ -98,6 +98,8 @@ LEGACY_VALUES: dict[tuple[str, str], Any] = {
     ("data", "val_photo_pairs"): DATA_DEFAULTS["val_photo_pairs"],
     # photo evaluations drew eval.pairs_per_object pairs before the key; no fine-tune reads it
     ("photos", "pairs_per_object"): 30,
+    # test renders without the recipe's ground plane, as before the key existed
+    ("eval", "ground"): False,
 }
 
 
@@ -182,6 +184,9 @@ EVAL_DEFAULTS: dict[str, Any] = {
     # augmentation, and test renders stay the clean renders every table so far was measured
     # on (as GSO scans are rendered in the paper); photos (--photos) test the real thing.
     "camera_effects": False,
+    # The ground plane (render.ground) under the rendered test objects too; off for the same
+    # reason: a recipe with a ground is scored on the pairs one without it is scored on.
+    "ground": False,
     "mnn_ratio": None,  # Lowe ratio for the +mnn baselines (e.g. 0.8), None = off
     "which": "best",  # checkpoint weights: best | last
     # Match-score threshold at test time for every learned matcher (None = each model's own
@@ -214,6 +219,7 @@ EVAL_CHECKS = {
     "pairs_per_object": Check("int", low=1),
     "seed_offset": Check("int", low=0),
     "camera_effects": Check("bool"),
+    "ground": Check("bool"),
     "mnn_ratio": Check("float", above=0, high=1, optional=True),
     "which": Check("str", choices=("best", "last")),
     "val_threshold": Check("str", choices=("grid", "model")),
