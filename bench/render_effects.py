@@ -1,6 +1,7 @@
 """What photo-like renders cost (not a test): time per pair of a render job with the plain
-black background against photo backgrounds (Debian's photos) and every camera effect, and the
-time of the effects alone per 640 x 480 view.
+black background against photo backgrounds (Debian's photos) and every camera effect, against
+a ground plane under every object (a Debian photo texture with its contact shadow), and the time
+of the effects alone per 640 x 480 view.
 
     .venv/bin/python bench/render_effects.py --meshes ../shared/meshes/ycb --objects 4 --pairs 3
 """
@@ -31,6 +32,9 @@ PHOTO_LIKE = {
         "jpeg": {"prob": 0.5},
     },
 }  # fmt: skip
+
+#: a ground under every pair whose cameras look down on it
+GROUND = {"ground": {"prob": 1.0, "texture": {"kind": "images", "image_dir": "debian"}}}
 
 
 def seconds_per_pair(meshes: Path, conf: dict, out: Path) -> float:
@@ -69,9 +73,14 @@ def main() -> None:
         base = {"pairs_per_mesh": args.pairs, "camera": {"baseline": "easy"}}
         plain = seconds_per_pair(meshes, base, Path(tmp) / "plain")
         photo = seconds_per_pair(meshes, {**base, **PHOTO_LIKE}, Path(tmp) / "photo")
+        ground = seconds_per_pair(meshes, {**base, **GROUND}, Path(tmp) / "ground")
     print(f"render job, black background: {plain:.2f} s per pair")
-    print(f"render job, photo backgrounds + effects: {photo:.2f} s per pair "
-          f"({100 * (photo / plain - 1):+.0f} %)")  # fmt: skip
+    print(
+        f"render job, photo backgrounds + effects: {photo:.2f} s per pair "
+        f"({100 * (photo / plain - 1):+.0f} %)"
+    )
+    print(f"render job, a ground under the object: {ground:.2f} s per pair "
+          f"({100 * (ground / plain - 1):+.0f} %)")  # fmt: skip
 
 
 if __name__ == "__main__":

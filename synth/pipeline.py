@@ -328,12 +328,14 @@ class PairRenderer:
             background = self.backgrounds.sample(rng, cam.height, cam.width)
             views.append((over_background(out, background), out))
         t = time.perf_counter()
+        # the object's overlap (a ground would meet the minimum with no object in common)
+        first = views[0][1]
+        depth0 = first.depth if ground is None else np.where(first.mask, first.depth, 0.0)
         _, valid = correspondence_field(
-            views[0][1].depth, pair.cam0.K, views[1][1].depth, pair.cam1.K, pair.T_1_0
+            depth0, pair.cam0.K, views[1][1].depth, pair.cam1.K, pair.T_1_0
         )
         timings["gt"] += time.perf_counter() - t
-        # the object's overlap: a ground would meet the minimum with no object in common
-        return pair, views, int((valid & views[0][1].mask).sum()), ground
+        return pair, views, int(valid.sum()), ground
 
 
 # Worker-process state: one PairRenderer per process, built by the pool initializer, or the
