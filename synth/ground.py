@@ -5,9 +5,10 @@ the static scene, so a matcher may match them and the pose they give is the obje
 on black, a matcher never sees that. :class:`GroundSampler` draws, per pair, a horizontal square
 under the object (a :class:`synth.render.GroundPlane` at its lowest vertex, world +z up),
 textured with a crop of a photo or noise, and darkened where the object is close above it: the
-soft contact shadow that makes an object look like it stands rather than floats. The shadow is baked into the texture, so both views see
-the same ground, and the ground is real geometry: it is in the depth, and its pixels get ground
-truth correspondences like the object's (the mask stays the object's).
+soft contact shadow that makes an object look like it stands rather than floats. The shadow is
+baked into the texture, so both views see the same ground, and the ground is real geometry: it
+is in the depth, and its pixels get ground truth correspondences like the object's (the mask
+stays the object's).
 
 Cast shadows of the lights are not drawn: pyrender draws shadow maps only with framebuffers,
 which OSMesa lacks.
