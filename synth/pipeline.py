@@ -90,7 +90,12 @@ EFFECTS_STREAM = 1
 #: Render keys added after datasets were rendered without them, with the value that renders
 #: what those datasets hold. At that value a key is left out of a render's identity, so folders,
 #: caches and protocols made before the key existed stay valid.
-LEGACY_RENDER_VALUES: dict[tuple[str, str], Any] = {("camera", "view1"): "rotated"}
+LEGACY_RENDER_VALUES: dict[tuple[str, str], Any] = {
+    ("camera", "view1"): "rotated",
+    ("lighting", "fill_lights"): [0, 0],
+    ("lighting", "fill_intensity"): [0.2, 0.8],
+    ("lighting", "roughness"): None,
+}
 
 
 def drop_legacy_render_values(conf: Mapping[str, Any]) -> dict[str, Any]:
@@ -253,7 +258,7 @@ class PairRenderer:
         best, attempts = -1, 0
         while attempts < self.conf["max_attempts"]:
             attempts += 1
-            pair, views, n, ground = self._sample_views(rng, loaded, record.mesh_id, timings)
+            pair, views, n, extra = self._sample_views(rng, loaded, record.mesh_id, timings)
             best = max(best, n)
             if n >= self.conf["min_correspondences"]:
                 break
@@ -293,7 +298,7 @@ class PairRenderer:
             n_correspondences=n,
             attempts=attempts,
             background=self.conf["background"]["kind"],
-            extra=ground_record(ground),
+            extra=extra,
         )
         if not self._info_written:  # before the first pair.json: a finished pair is described
             ds.write_dataset_info(self.out, self.identity)
@@ -310,20 +315,21 @@ class PairRenderer:
 
     def _sample_views(
         self, rng: np.random.Generator, loaded: LoadedMesh, key: str, timings: dict
-    ) -> tuple[CameraPair, list, int, Any]:
-        """Draw a camera pair (and its ground), render both views; return them with their
-        overlap in object pixels and the ground (None without one)."""
+    ) -> tuple[CameraPair, list, int, dict]:
+        """Draw a camera pair (and its ground and material), render both views; return them
+        with their overlap in object pixels and what the record's ``extra`` says of them."""
         pair = self.cameras.sample(rng)
         ground = None
         if self.ground.enabled:
             t = time.perf_counter()
             ground = self.ground.sample(rng, loaded.mesh, key, (pair.cam0, pair.cam1))
             timings["ground"] += time.perf_counter() - t
+        roughness = self.lighting.sample_roughness(rng)
         views = []
         for cam in (pair.cam0, pair.cam1):
             lighting = self.lighting.sample(rng, cam)
             t = time.perf_counter()
-            out = self.renderer.render(loaded.mesh, key, cam, lighting, ground)
+            out = self.renderer.render(loaded.mesh, key, cam, lighting, ground, roughness)
             timings["render"] += time.perf_counter() - t
             background = self.backgrounds.sample(rng, cam.height, cam.width)
             views.append((over_background(out, background), out))
@@ -335,7 +341,10 @@ class PairRenderer:
             depth0, pair.cam0.K, views[1][1].depth, pair.cam1.K, pair.T_1_0
         )
         timings["gt"] += time.perf_counter() - t
-        return pair, views, int(valid.sum()), ground
+        extra = ground_record(ground)
+        if roughness is not None:
+            extra["roughness"] = roughness
+        return pair, views, int(valid.sum()), extra
 
 
 # Worker-process state: one PairRenderer per process, built by the pool initializer, or the

@@ -173,6 +173,13 @@ class LightingSampler:
         "cone_deg": 60.0,  # lights travel within this angle of the viewing direction
         "color_temp_jitter": 0.15,  # warm/cool tint: red *= 1+t, blue *= 1-t, t in [-j, j]
         "point_distance": [1.5, 3.0],  # point light distance from the camera, scene units
+        # dim directional lights from anywhere around the object (inclusive count range): light
+        # from the room rather than one flat ambient level; [0, 0]: none
+        "fill_lights": [0, 0],
+        "fill_intensity": [0.2, 0.8],
+        # the object's material roughness, drawn once per pair from this range (lower: sharper,
+        # brighter highlights that move with the view); None keeps each mesh's own
+        "roughness": None,
     }
     #: Value checks of every key (:func:`synth.config.check_values`). The ranges are drawn from
     #: with ``rng.uniform(lo, hi)``, so each must be a pair (no single number).
@@ -184,6 +191,9 @@ class LightingSampler:
         "cone_deg": Check("float", low=0, high=180),
         "color_temp_jitter": Check("float", low=0, below=1),
         "point_distance": Check("range", low=0),
+        "fill_lights": Check("range", of="int", low=0),
+        "fill_intensity": Check("range", low=0),
+        "roughness": Check("range", low=0, high=1, optional=True),
     }
 
     def __init__(self, conf: dict | None = None):
@@ -220,7 +230,21 @@ class LightingSampler:
             else:
                 lights.append(Light("directional", self._tint(rng), intensity, direction))
         ambient = np.full(3, rng.uniform(*c["ambient"])) * self._tint(rng)
+        lo, hi = (int(x) for x in c["fill_lights"])
+        if hi > 0:  # drawn only when asked for: other renders keep their draws
+            for _ in range(int(rng.integers(lo, hi + 1))):
+                direction = rng.normal(size=3)
+                direction /= max(float(np.linalg.norm(direction)), 1e-12)
+                intensity = rng.uniform(*c["fill_intensity"])
+                lights.append(Light("directional", self._tint(rng), intensity, direction))
         return Lighting(ambient=ambient, lights=lights)
+
+    def sample_roughness(self, rng: np.random.Generator) -> float | None:
+        """The object's roughness for one pair (both views), or None (nothing drawn) to keep
+        the mesh's own."""
+        if self.conf["roughness"] is None:
+            return None
+        return float(rng.uniform(*self.conf["roughness"]))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -310,6 +334,12 @@ class _CachedMesh:
     center: np.ndarray  # (3,) centre of a sphere holding all vertices, for near/far planes
     radius: float  # its radius (1 for a normalised mesh centred at the origin)
     signature: tuple[int, int]  # (vertices, faces), to catch a key reused for another mesh
+    roughness: list[float] = field(default_factory=list)  # each primitive's own
+
+    def set_roughness(self, value: float | None) -> None:
+        """Every primitive's roughness to ``value``, or back to its own with None."""
+        for prim, own in zip(self.node.mesh.primitives, self.roughness):
+            prim.material.roughnessFactor = own if value is None else float(value)
 
 
 def _ordered_light_scene(pyrender: Any) -> type:
@@ -485,7 +515,8 @@ class Renderer:
         center = 0.5 * (vertices.min(0) + vertices.max(0))
         radius = float(np.linalg.norm(vertices - center, axis=1).max())
         signature = (len(mesh.vertices), len(mesh.faces))
-        return _CachedMesh(node, depth_node, center, radius, signature)
+        own = [float(p.material.roughnessFactor) for p in pmesh.primitives]
+        return _CachedMesh(node, depth_node, center, radius, signature, own)
 
     def _remove(self, entry: _CachedMesh) -> None:
         # Removing a node frees its buffers and textures at the next render.
@@ -598,9 +629,11 @@ class Renderer:
         camera: Camera,
         lighting: Lighting | None,
         ground: GroundPlane | None = None,
+        roughness: float | None = None,
     ) -> RenderOutput:
         flags = self._pyrender.RenderFlags
         floor = self._ground_entry(ground)
+        entry.set_roughness(roughness)
         self._set_camera(camera, entry.center, entry.radius, ground)
         self._set_lights(lighting or default_lighting(), camera)
         self._show_only(entry.node, *([floor.node] if floor else []))
@@ -694,6 +727,7 @@ class Renderer:
         camera: Camera,
         lighting: Lighting | None = None,
         ground: GroundPlane | None = None,
+        roughness: float | None = None,
     ) -> RenderOutput:
         """Render one view of a mesh normalised to bounding radius 1 around the origin.
 
@@ -704,13 +738,14 @@ class Renderer:
             lighting: None for :func:`default_lighting`.
             ground: a ground plane under the object (:mod:`synth.ground`), in the depth and the
                 colour but not the mask; views of one ground key reuse its upload.
+            roughness: the object's material roughness in [0, 1] for this view (None: its own).
         """
         if (camera.width, camera.height) != (self.width, self.height):
             raise ValueError(
                 f"camera is {camera.width}x{camera.height} but the renderer is "
                 f"{self.width}x{self.height}; use one Renderer per image size"
             )
-        return self._render_entry(self._get(mesh, mesh_key), camera, lighting, ground)
+        return self._render_entry(self._get(mesh, mesh_key), camera, lighting, ground, roughness)
 
     def close(self) -> None:
         """Free the GL context and everything uploaded to it."""

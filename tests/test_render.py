@@ -199,6 +199,41 @@ def test_lighting_changes_shading_not_geometry(renderers):
         Light("spot", np.ones(3), 1.0, np.zeros(3))
 
 
+def test_fill_lights_and_roughness_are_drawn_only_when_asked_for(renderers):
+    """Fill lights come from every side and a drawn roughness changes the highlights, not the
+    geometry; at their defaults nothing is drawn, so other renders keep their draws."""
+    cam = oblique_camera()
+    plain, fill = LightingSampler(), LightingSampler({"fill_lights": [4, 4]})
+    a, b = np.random.default_rng(5), np.random.default_rng(5)
+    assert plain.sample_roughness(a) is None
+    first, second = plain.sample(a, cam), fill.sample(b, cam)
+    assert len(second.lights) == len(first.lights) + 4
+    np.testing.assert_array_equal(first.ambient, second.ambient)  # the same draws before them
+    fills = np.array([light.vector for light in second.lights[len(first.lights) :]])
+    assert np.allclose(np.linalg.norm(fills, axis=1), 1.0)
+    with pytest.raises(ConfigError, match="roughness"):
+        LightingSampler({"roughness": [0.2, 1.5]})
+    from synth.pipeline import normalise_render_conf, render_identity
+
+    ident = render_identity(normalise_render_conf({}))["lighting"]  # as before the keys existed
+    assert not {"fill_lights", "fill_intensity", "roughness"} & set(ident)
+    tuned = normalise_render_conf({"lighting": {"roughness": [0.3, 0.6]}})
+    assert render_identity(tuned)["lighting"]["roughness"] == [0.3, 0.6]
+
+    r = renderers["single"]
+    mesh = trimesh.creation.icosphere(subdivisions=3)
+    mesh.visual.vertex_colors = np.array([128, 128, 128, 255], dtype=np.uint8)
+    head_on = Lighting(ambient=0.1, lights=[Light("directional", np.ones(3), 4.0, [0, 0, 1])])
+    glossy = r.render(mesh, "grey", cam, head_on, roughness=0.15)
+    matte = r.render(mesh, "grey", cam, head_on, roughness=1.0)
+    np.testing.assert_array_equal(glossy.depth, matte.depth)
+    assert glossy.rgb[glossy.mask].max() > matte.rgb[matte.mask].max() + 20  # a highlight
+    drawn_with = r._cache["grey"].node.mesh.primitives[0].material
+    assert drawn_with.roughnessFactor == pytest.approx(1.0)
+    r.render(mesh, "grey", cam, head_on)  # None: the mesh's own roughness again
+    assert drawn_with.roughnessFactor == pytest.approx(r._cache["grey"].roughness[0])
+
+
 def test_lights_reach_the_shader_in_their_order(renderers):
     # pyrender's own sets of light nodes iterate in an order of object ids, so the shader summed
     # the lights in another order on each render and a few pixels rounded differently.
