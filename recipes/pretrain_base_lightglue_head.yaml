@@ -8,28 +8,8 @@
 #   adapt pretrain ... --resume --export checkpoints/base/omniglue --which step:400
 # Step 0 (LightGlue itself) scores best on the photos and loses on renders; step 400 is the best
 # later step on the photos (56.3, 59.1, 59.6, 60.4, 58.2, 60.2 at steps 100..600; 61.7 at 0).
-extends: pretrain_base_scenes
-
-data:
-  scenes:
-    render:
-      effects:
-        exposure: {prob: 0.5}
-        white_balance: {prob: 0.5}
-        vignetting: {prob: 0.5}
-        defocus: {prob: 0.3}
-        motion_blur: {prob: 0.15}
-        noise: {prob: 0.7}
-        jpeg: {prob: 0.5}
+extends: pretrain_scenes_effects
 
 matcher:
   pos_embed: rotary
   head: dual_softmax
-
-train:
-  lr: 3.0e-5                 # a third of the SH stage's: 1e-4 lost the photos within 50 steps
-  steps: 600
-  val_every: 100
-  best_metric: photos_acc_mean
-  best_mode: max
-  keep_validated: true

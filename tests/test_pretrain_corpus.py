@@ -225,6 +225,32 @@ def test_omniglue_with_lightglues_head_starts_as_lightglue():
     assert "head.matchability" not in warm_start_from_lightglue(sinkhorn, state)
 
 
+def test_superglue_with_lightglues_head_starts_as_omniglue_without_positions():
+    """SuperGlue's keypoint encoder starts at zero, so with head: dual_softmax its warm start is
+    LightGlue's layers and head on appearance alone: OmniGlue's with pos_embed: none."""
+    state = lightglue_state("aliked")
+    common = {"size": "paper", "mlp_activation": "gelu", "head": "dual_softmax",
+              "filter_threshold": 0.05}  # fmt: skip
+    sg = get_matcher("superglue", common)
+    og = get_matcher("omniglue", {**common, "guidance": "none", "pos_embed": "none"})
+    assert "head.matchability" in warm_start_from_lightglue(sg, state)
+    warm_start_from_lightglue(og, state)
+    torch.manual_seed(1)
+    size = torch.tensor([[640.0, 480.0]])
+    k0, k1 = torch.rand(1, 30, 2) * size, torch.rand(1, 25, 2) * size
+    desc0 = F.normalize(torch.randn(1, 30, 128), dim=-1)
+    desc1 = torch.cat([desc0[:, :15] + 0.05 * torch.randn(1, 15, 128), torch.randn(1, 10, 128)], 1)
+    data = {"keypoints0": k0, "keypoints1": k1, "descriptors0": desc0,
+            "descriptors1": F.normalize(desc1, dim=-1), "image_size0": size,
+            "image_size1": size}  # fmt: skip
+    with torch.no_grad():
+        a, b = sg.eval()(data), og.eval()(data)
+    torch.testing.assert_close(a["log_assignment"], b["log_assignment"], atol=1e-4, rtol=1e-4)
+    assert (a["matches0"] > -1).sum() > 5 and torch.equal(a["matches0"], b["matches0"])
+    with pytest.raises(Exception, match="head"):
+        get_matcher("superglue", {"head": "softmax"})
+
+
 def test_warm_start_refuses_other_sizes():
     model = get_matcher("superglue", {"size": "cpu-small"})
     with pytest.raises(Exception, match="size: paper"):

@@ -6,7 +6,9 @@ descriptor once at the input, so positions reach the values of every attention; 
 full (no guidance) and plain (``q = Wq d``, ``k = Wk d``, ``v = Wv d``).
 
 Deviation from the original: LayerNorm instead of BatchNorm in the MLPs (padding-invariant), and a
-linear input projection when the descriptor width differs from ``dim``.
+linear input projection when the descriptor width differs from ``dim``. ``head: dual_softmax``
+(not the paper's) replaces the Sinkhorn head with LightGlue's dual softmax and matchability
+(:mod:`adapt.models.dual_softmax`), as OmniGlue's option does.
 """
 
 from __future__ import annotations
@@ -17,7 +19,15 @@ import torch
 from torch import nn
 
 from adapt.models.attention import GNNBlock
-from adapt.models.base import MLP, BaseMatcher, match_outputs, normalize_keypoints, resolve_size
+from adapt.models.base import (
+    MLP,
+    BaseMatcher,
+    check_choice,
+    match_outputs,
+    normalize_keypoints,
+    resolve_size,
+)
+from adapt.models.dual_softmax import DualSoftmaxHead
 from adapt.models.sinkhorn import SinkhornHead
 
 
@@ -35,6 +45,7 @@ class SuperGlue(BaseMatcher):
         "input_dim": 128,
         # update-MLP activation: relu (the paper) | gelu (LightGlue's, for a LightGlue warm start)
         "mlp_activation": "relu",
+        "head": "sinkhorn",  # "sinkhorn" (the paper: one learnable dustbin) | "dual_softmax"
         "sinkhorn_iters": 100,
         "filter_threshold": 0.2,
         "loss": {"nll_balancing": 0.5},
@@ -42,6 +53,7 @@ class SuperGlue(BaseMatcher):
 
     def __init__(self, conf: dict[str, Any] | None = None) -> None:
         super().__init__(conf)
+        check_choice(self.conf, "head", ("sinkhorn", "dual_softmax"))
         dim, n_layers, heads = resolve_size(self.conf)
         in_dim = self.conf["input_dim"]
         self.input_proj = nn.Identity() if in_dim == dim else nn.Linear(in_dim, dim)
@@ -49,7 +61,10 @@ class SuperGlue(BaseMatcher):
         self.layers = nn.ModuleList(
             [GNNBlock(dim, heads, self.conf["mlp_activation"]) for _ in range(n_layers)]
         )
-        self.head = SinkhornHead(dim, self.conf["sinkhorn_iters"])
+        self.head: nn.Module = (
+            DualSoftmaxHead(dim) if self.conf["head"] == "dual_softmax"
+            else SinkhornHead(dim, self.conf["sinkhorn_iters"])
+        )  # fmt: skip
 
     def _forward(self, data: dict[str, torch.Tensor]) -> dict[str, Any]:
         mask0, mask1 = data["mask0"], data["mask1"]

@@ -175,8 +175,8 @@ def model_origin(card: Mapping[str, Any] | None, matcher: str, features: Mapping
     ``no DINOv2``), ``features`` (the local extractor, e.g. ``ALIKED-n16``) and ``init``
     (where its weights come from: LightGlue's bundled ones, a pretraining warm-started from
     LightGlue or from scratch, or a fine-tune of a named base); ``positions`` too where an
-    OmniGlue encodes them as LightGlue does (``pos_embed: rotary``), and ``head`` where it has
-    LightGlue's head (``head: dual_softmax``)."""
+    OmniGlue encodes them as LightGlue does (``pos_embed: rotary``), and ``head`` where an
+    OmniGlue or SuperGlue has LightGlue's head (``head: dual_softmax``)."""
     ex = features.get("extractor") or {}
     local = str(ex.get("model") or ex.get("name") or "?")
     local = local.upper() if local.lower() in ("sift", "disk") else local
@@ -205,7 +205,7 @@ def model_origin(card: Mapping[str, Any] | None, matcher: str, features: Mapping
     matcher_conf = (card.get("matcher") or {}).get("conf") or {}
     if matcher_conf.get("pos_embed") == "rotary":
         origin["positions"] = "rotary positions"  # not the paper's position MLP
-    if matcher == "omniglue" and matcher_conf.get("head") == "dual_softmax":
+    if matcher in ("omniglue", "superglue") and matcher_conf.get("head") == "dual_softmax":
         origin["head"] = "LightGlue's head"  # not the paper's Sinkhorn
     return origin
 
