@@ -516,12 +516,15 @@ def test_render_conf(conf: dict[str, Any]) -> dict[str, Any]:
     from synth.ground import GroundSampler
 
     render = conf["render"]
-    defaults = {"effects": CameraEffects.default_conf, "ground": GroundSampler.default_conf}
+    # render section -> (the eval key that keeps it on the test pairs, its off settings)
+    augmentations = {
+        "effects": ("camera_effects", CameraEffects.default_conf),
+        "ground": ("ground", GroundSampler.default_conf),
+    }
     cleaned = {
-        key: copy.deepcopy(default)
-        for key, default in defaults.items()
-        if render.get(key, default) != default
-        and not conf["eval"].get("camera_effects" if key == "effects" else key)
+        section: copy.deepcopy(off)
+        for section, (keep, off) in augmentations.items()
+        if render.get(section, off) != off and not conf["eval"].get(keep)
     }
     return {**render, **cleaned} if cleaned else render
 
