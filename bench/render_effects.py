@@ -1,7 +1,8 @@
 """What photo-like renders cost (not a test): time per pair of a render job with the plain
 black background against photo backgrounds (Debian's photos) and every camera effect, against
-a ground plane under every object (a Debian photo texture with its contact shadow), and the time
-of the effects alone per 640 x 480 view.
+a ground plane under every object (a Debian photo texture with its contact shadow), against
+clutter in every pair (1-3 Debian-textured pieces), and the time of the effects alone per
+640 x 480 view.
 
     .venv/bin/python bench/render_effects.py --meshes ../shared/meshes/ycb --objects 4 --pairs 3
 """
@@ -35,6 +36,9 @@ PHOTO_LIKE = {
 
 #: a ground under every pair whose cameras look down on it
 GROUND = {"ground": {"prob": 1.0, "texture": {"kind": "images", "image_dir": "debian"}}}
+
+#: clutter in every pair
+CLUTTER = {"clutter": {"prob": 1.0, "texture": {"kind": "images", "image_dir": "debian"}}}
 
 
 def seconds_per_pair(meshes: Path, conf: dict, out: Path) -> float:
@@ -74,6 +78,7 @@ def main() -> None:
         plain = seconds_per_pair(meshes, base, Path(tmp) / "plain")
         photo = seconds_per_pair(meshes, {**base, **PHOTO_LIKE}, Path(tmp) / "photo")
         ground = seconds_per_pair(meshes, {**base, **GROUND}, Path(tmp) / "ground")
+        clutter = seconds_per_pair(meshes, {**base, **CLUTTER}, Path(tmp) / "clutter")
     print(f"render job, black background: {plain:.2f} s per pair")
     print(
         f"render job, photo backgrounds + effects: {photo:.2f} s per pair "
@@ -81,6 +86,8 @@ def main() -> None:
     )
     print(f"render job, a ground under the object: {ground:.2f} s per pair "
           f"({100 * (ground / plain - 1):+.0f} %)")  # fmt: skip
+    print(f"render job, clutter beside and in front: {clutter:.2f} s per pair "
+          f"({100 * (clutter / plain - 1):+.0f} %)")  # fmt: skip
 
 
 if __name__ == "__main__":

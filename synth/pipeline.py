@@ -23,6 +23,7 @@ import numpy as np
 
 from synth import dataset as ds
 from synth.cameras import CameraPair, CameraSampler, parse_baseline
+from synth.clutter import ClutterSampler, clutter_record
 from synth.config import Check, check_values, merge, prefixed
 from synth.effects import CameraEffects
 from synth.ground import GroundSampler, ground_record
@@ -43,6 +44,7 @@ DEFAULT_RENDER_CONF = {
     "lighting": LightingSampler.default_conf,
     "background": BackgroundSampler.default_conf,
     "ground": GroundSampler.default_conf,
+    "clutter": ClutterSampler.default_conf,
     "effects": CameraEffects.default_conf,
     # A pair is resampled while fewer view-0 pixels than this are visible in view 1.
     "min_correspondences": 2000,
@@ -64,6 +66,7 @@ RENDER_CHECKS = {
     **prefixed("lighting.", LightingSampler.conf_checks),
     **prefixed("background.", BackgroundSampler.conf_checks),
     **prefixed("ground.", GroundSampler.conf_checks),
+    **prefixed("clutter.", ClutterSampler.conf_checks),
     **prefixed("effects.", CameraEffects.conf_checks),
 }
 
@@ -111,10 +114,11 @@ def drop_legacy_render_values(conf: Mapping[str, Any]) -> dict[str, Any]:
         float(e.get("prob", 0)) > 0 for e in effects.values() if isinstance(e, Mapping)
     ):
         out.pop("effects")
-    # likewise a ground that is never drawn
-    ground = out.get("ground")
-    if isinstance(ground, Mapping) and not float(ground.get("prob", 0)) > 0:
-        out.pop("ground")
+    # likewise a ground or clutter that is never drawn
+    for section in ("ground", "clutter"):
+        drawn = out.get(section)
+        if isinstance(drawn, Mapping) and not float(drawn.get("prob", 0)) > 0:
+            out.pop(section)
     return out
 
 
@@ -221,6 +225,7 @@ class PairRenderer:
         self.lighting = LightingSampler(conf["lighting"])
         self.backgrounds = BackgroundSampler(conf["background"])
         self.ground = GroundSampler(conf.get("ground"))
+        self.clutter = ClutterSampler(conf.get("clutter"))
         self.effects = CameraEffects(conf.get("effects"))
         cam = conf["camera"]
         self.renderer = Renderer(cam["width"], cam["height"], platform=conf["platform"])
@@ -316,32 +321,39 @@ class PairRenderer:
     def _sample_views(
         self, rng: np.random.Generator, loaded: LoadedMesh, key: str, timings: dict
     ) -> tuple[CameraPair, list, int, dict]:
-        """Draw a camera pair (and its ground and material), render both views; return them
-        with their overlap in object pixels and what the record's ``extra`` says of them."""
+        """Draw a camera pair (and its ground, clutter and material), render both views;
+        return them with their overlap in object pixels and what the record's ``extra`` says
+        of them."""
         pair = self.cameras.sample(rng)
-        ground = None
+        ground = clutter = None
         if self.ground.enabled:
             t = time.perf_counter()
             ground = self.ground.sample(rng, loaded.mesh, key, (pair.cam0, pair.cam1))
             timings["ground"] += time.perf_counter() - t
+        if self.clutter.enabled:
+            t = time.perf_counter()
+            clutter = self.clutter.sample(rng, loaded.mesh, key, (pair.cam0, pair.cam1), ground)
+            timings["clutter"] += time.perf_counter() - t
         roughness = self.lighting.sample_roughness(rng)
         views = []
         for cam in (pair.cam0, pair.cam1):
             lighting = self.lighting.sample(rng, cam)
             t = time.perf_counter()
-            out = self.renderer.render(loaded.mesh, key, cam, lighting, ground, roughness)
+            out = self.renderer.render(loaded.mesh, key, cam, lighting, ground, roughness, clutter)
             timings["render"] += time.perf_counter() - t
             background = self.backgrounds.sample(rng, cam.height, cam.width)
             views.append((over_background(out, background), out))
         t = time.perf_counter()
-        # the object's overlap (a ground would meet the minimum with no object in common)
+        # the object's overlap (a ground or clutter would meet the minimum with no object in
+        # common)
         first = views[0][1]
-        depth0 = first.depth if ground is None else np.where(first.mask, first.depth, 0.0)
+        alone = ground is None and clutter is None
+        depth0 = first.depth if alone else np.where(first.mask, first.depth, 0.0)
         _, valid = correspondence_field(
             depth0, pair.cam0.K, views[1][1].depth, pair.cam1.K, pair.T_1_0
         )
         timings["gt"] += time.perf_counter() - t
-        extra = ground_record(ground)
+        extra = {**ground_record(ground), **clutter_record(clutter)}
         if roughness is not None:
             extra["roughness"] = roughness
         return pair, views, int(valid.sum()), extra

@@ -301,6 +301,33 @@ class GroundPlane:
         return np.where(inside, z, 0.0).reshape(camera.height, camera.width).astype(np.float32)
 
 
+@dataclass
+class Clutter:
+    """Textured pieces standing still in the scene beside or in front of the object.
+
+    They are static (world frame, scene units), so both views see them where they are and their
+    pixels get ground truth correspondences from depth; they are in the depth, never in the mask.
+
+    Attributes:
+        meshes: the pieces, textured, in world coordinates.
+        roughness: their material's roughness in [0, 1].
+        key: identifies the draw, so a renderer reuses one upload for both views of a pair.
+    """
+
+    meshes: list[trimesh.Trimesh]
+    roughness: float = 0.8
+    key: str = ""
+
+    def spheres(self) -> np.ndarray:
+        """(N, 4) a sphere around each piece: world centre and radius."""
+        out = np.zeros((len(self.meshes), 4))
+        for i, mesh in enumerate(self.meshes):
+            v = np.asarray(mesh.vertices, dtype=np.float64)
+            out[i, :3] = 0.5 * (v.min(0) + v.max(0))
+            out[i, 3] = float(np.linalg.norm(v - out[i, :3], axis=1).max())
+        return out
+
+
 # ---------------------------------------------------------------------------------------------
 # Renderer
 # ---------------------------------------------------------------------------------------------
@@ -311,11 +338,13 @@ class RenderOutput:
     """One rendered view.
 
     Attributes:
-        rgb: (H, W, 3) uint8, object (and ground, where the view has one) over black.
+        rgb: (H, W, 3) uint8, object (and ground and clutter, where the view has them) over
+            black.
         depth: (H, W) float32 camera z at pixel centres (scene units), 0 where there is no surface
-            (the ground is a surface).
-        mask: (H, W) bool object pixels (``depth > 0`` off the ground).
-        coverage: (H, W) float32 in [0, 1], the share of each pixel the object and ground cover
+            (the ground and the clutter are surfaces).
+        mask: (H, W) bool object pixels (``depth > 0`` where the visible surface is the
+            object's: off the ground, not behind a piece of clutter).
+        coverage: (H, W) float32 in [0, 1], the share of each pixel the surfaces cover
             where the colour is antialiased (EGL's multisampled pass: ``rgb`` is then their
             colour times the coverage over black); None where it is not (OSMesa: ``mask`` is
             exact).
@@ -477,6 +506,7 @@ class Renderer:
         self._light_nodes: list[Any] = []
         self._cache: OrderedDict[str, _CachedMesh] = OrderedDict()
         self._ground: tuple[str, _CachedMesh] | None = None  # (ground key, its nodes)
+        self._clutter: tuple[str, list[_CachedMesh]] | None = None  # (clutter key, its pieces)
         if self_check:
             self._self_check()
 
@@ -560,10 +590,31 @@ class Renderer:
             self._ground = (ground.key, self._convert(quad, roughness=ground.roughness))
         return self._ground[1]
 
+    def _clutter_entries(self, clutter: Clutter | None) -> list[_CachedMesh]:
+        """The uploaded pieces of ``clutter``, kept while views share its key; a previous
+        draw's are removed."""
+        if self._clutter is not None and (
+            clutter is None or not clutter.key or clutter.key != self._clutter[0]
+        ):
+            for entry in self._clutter[1]:
+                self._remove(entry)
+            self._clutter = None
+        if clutter is None:
+            return []
+        if self._clutter is None:
+            pieces = [self._convert(m, roughness=clutter.roughness) for m in clutter.meshes]
+            self._clutter = (clutter.key, pieces)
+        return self._clutter[1]
+
     # -- per view state --------------------------------------------------------------------------
 
     def _set_camera(
-        self, camera: Camera, center: np.ndarray, radius: float, ground: GroundPlane | None = None
+        self,
+        camera: Camera,
+        center: np.ndarray,
+        radius: float,
+        ground: GroundPlane | None = None,
+        clutter: Clutter | None = None,
     ) -> None:
         K = np.asarray(camera.K, dtype=np.float64)
         if abs(K[0, 1]) > 1e-12:
@@ -588,6 +639,14 @@ class Renderer:
             cos_edge = float((1.0 / np.linalg.norm(rays, axis=0)).min())
             height = abs(float(camera.T_world_cam[2, 3]) - ground.height)
             near = min(near, 0.99 * height * cos_edge)
+        if clutter is not None and clutter.meshes:
+            spheres = clutter.spheres()
+            world = np.c_[spheres[:, :3], np.ones(len(spheres))].T
+            z = (invert_pose(camera.T_world_cam) @ world)[2]
+            ahead = z + spheres[:, 3] > 0  # pieces behind the camera are never drawn
+            if ahead.any():
+                far = max(far, float((z + spheres[:, 3])[ahead].max()) + margin)
+                near = min(near, float((z - spheres[:, 3])[ahead].min()) - margin)
         near = max(near, 1e-4 * far)
         cam.znear = min(cam.znear, near)  # pyrender checks znear < zfar on every assignment
         cam.zfar = far
@@ -616,6 +675,7 @@ class Renderer:
 
     def _show_only(self, *nodes: Any) -> None:
         entries = list(self._cache.values()) + ([self._ground[1]] if self._ground else [])
+        entries += self._clutter[1] if self._clutter else []
         for entry in entries:
             entry.node.mesh.is_visible = False
             if entry.depth_node is not None:
@@ -630,13 +690,16 @@ class Renderer:
         lighting: Lighting | None,
         ground: GroundPlane | None = None,
         roughness: float | None = None,
+        clutter: Clutter | None = None,
     ) -> RenderOutput:
         flags = self._pyrender.RenderFlags
         floor = self._ground_entry(ground)
+        pieces = self._clutter_entries(clutter)
         entry.set_roughness(roughness)
-        self._set_camera(camera, entry.center, entry.radius, ground)
+        self._set_camera(camera, entry.center, entry.radius, ground, clutter)
         self._set_lights(lighting or default_lighting(), camera)
-        self._show_only(entry.node, *([floor.node] if floor else []))
+        scenery = ([floor] if floor else []) + pieces
+        self._show_only(entry.node, *(e.node for e in scenery))
         # A multisampled pass (a depth node exists for it) blends the silhouette with the clear
         # colour; its alpha is the coverage that composites it over a background without a rim.
         msaa = entry.depth_node is not None
@@ -647,11 +710,7 @@ class Renderer:
             coverage = np.ascontiguousarray(rgb[..., 3], dtype=np.float32) / 255.0
             rgb = rgb[..., :3]
         if msaa:
-            depth_nodes = [entry.depth_node] + ([floor.depth_node] if floor else [])
-            self._show_only(*depth_nodes)
-            _, depth = self._offscreen.render(
-                self._scene, flags.SEG, seg_node_map={n: (255, 255, 255) for n in depth_nodes}
-            )
+            depth = self._depth_pass([entry.depth_node] + [e.depth_node for e in scenery])
         depth = np.ascontiguousarray(depth, dtype=np.float32)
         mask = depth > 0
         if ground is not None:
@@ -659,9 +718,30 @@ class Renderer:
             # (about 1e-7 relative here; object points closer to the plane count as ground)
             plane = ground.depth(camera)
             mask &= (plane <= 0) | (depth < plane * (1.0 - 2e-5))
+        if pieces:
+            # the object's own depth: where a piece is nearer, the pixel is the piece's
+            if msaa:
+                alone = self._depth_pass([entry.depth_node])
+            else:
+                self._show_only(entry.node)
+                alone = self._offscreen.render(
+                    self._scene, flags.DEPTH_ONLY | flags.SKIP_CULL_FACES
+                )
+            alone = np.asarray(alone, dtype=np.float32)
+            mask &= (alone > 0) & (depth >= alone * (1.0 - 2e-5))
         return RenderOutput(
             rgb=np.ascontiguousarray(rgb), depth=depth, mask=mask, coverage=coverage
         )
+
+    def _depth_pass(self, depth_nodes: list[Any]) -> np.ndarray:
+        """Depth of ``depth_nodes`` alone, rasterised at pixel centres (no multisampling)."""
+        self._show_only(*depth_nodes)
+        _, depth = self._offscreen.render(
+            self._scene,
+            self._pyrender.RenderFlags.SEG,
+            seg_node_map={n: (255, 255, 255) for n in depth_nodes},
+        )
+        return depth
 
     def _self_check(self) -> None:
         """Verify on this GL driver that depth and coverage are sampled at OpenCV pixel centres.
@@ -728,6 +808,7 @@ class Renderer:
         lighting: Lighting | None = None,
         ground: GroundPlane | None = None,
         roughness: float | None = None,
+        clutter: Clutter | None = None,
     ) -> RenderOutput:
         """Render one view of a mesh normalised to bounding radius 1 around the origin.
 
@@ -739,13 +820,16 @@ class Renderer:
             ground: a ground plane under the object (:mod:`synth.ground`), in the depth and the
                 colour but not the mask; views of one ground key reuse its upload.
             roughness: the object's material roughness in [0, 1] for this view (None: its own).
+            clutter: pieces standing beside or in front of the object (:mod:`synth.clutter`), in
+                the depth and the colour but not the mask; views of one key reuse its upload.
         """
         if (camera.width, camera.height) != (self.width, self.height):
             raise ValueError(
                 f"camera is {camera.width}x{camera.height} but the renderer is "
                 f"{self.width}x{self.height}; use one Renderer per image size"
             )
-        return self._render_entry(self._get(mesh, mesh_key), camera, lighting, ground, roughness)
+        entry = self._get(mesh, mesh_key)
+        return self._render_entry(entry, camera, lighting, ground, roughness, clutter)
 
     def close(self) -> None:
         """Free the GL context and everything uploaded to it."""
@@ -754,6 +838,7 @@ class Renderer:
             self._offscreen = None
             self._cache.clear()
             self._ground = None
+            self._clutter = None
 
     def __enter__(self) -> Renderer:
         return self

@@ -339,3 +339,17 @@ def test_test_renders_have_no_ground_unless_eval_ground(tmp_path):
     assert render_identity(test_render_conf(grounded)) == render_identity(test_render_conf(clean))
     kept = build_eval_config("quick", base + ["render.ground.prob=0.5", "eval.ground=true"])
     assert render_identity(test_render_conf(kept))["ground"]["prob"] == 0.5
+
+
+def test_test_renders_have_no_clutter_unless_eval_clutter(tmp_path):
+    """Clutter (render.clutter) augments training renders like the ground plane."""
+    from adapt.jobs.evaluate import build_eval_config, test_render_conf
+    from synth.pipeline import render_identity
+
+    base = [f"data.cache_dir={tmp_path}", "eval.match_threshold=0.02"]
+    clean = build_eval_config("quick", base)
+    cluttered = build_eval_config("quick", base + ["render.clutter.prob=0.5"])
+    assert render_identity(cluttered["render"])["clutter"]["prob"] == 0.5
+    assert render_identity(test_render_conf(cluttered)) == render_identity(test_render_conf(clean))
+    kept = build_eval_config("quick", base + ["render.clutter.prob=0.5", "eval.clutter=true"])
+    assert render_identity(test_render_conf(kept))["clutter"]["prob"] == 0.5

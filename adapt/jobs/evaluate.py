@@ -509,9 +509,11 @@ def held_out_objects(
 
 def test_render_conf(conf: dict[str, Any]) -> dict[str, Any]:
     """The render settings of the test pairs: ``conf["render"]`` without its camera effects
-    unless ``eval.camera_effects`` and without its ground plane unless ``eval.ground`` (both
-    augment training and validation renders; the test renders stay clean, so tables of recipes
-    with and without them score the same pairs)."""
+    unless ``eval.camera_effects``, without its ground plane unless ``eval.ground`` and
+    without its clutter unless ``eval.clutter`` (they augment training and validation renders;
+    the test renders stay clean, so tables of recipes with and without them score the same
+    pairs)."""
+    from synth.clutter import ClutterSampler
     from synth.effects import CameraEffects
     from synth.ground import GroundSampler
 
@@ -520,6 +522,7 @@ def test_render_conf(conf: dict[str, Any]) -> dict[str, Any]:
     augmentations = {
         "effects": ("camera_effects", CameraEffects.default_conf),
         "ground": ("ground", GroundSampler.default_conf),
+        "clutter": ("clutter", ClutterSampler.default_conf),
     }
     cleaned = {
         section: copy.deepcopy(off)

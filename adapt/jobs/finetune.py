@@ -298,6 +298,8 @@ PATH_KEYS: tuple[tuple[str, ...], ...] = (
     ("data", "val_photos"),
     ("features", "cache_dir"),
     ("render", "background", "image_dir"),
+    ("render", "ground", "texture", "image_dir"),
+    ("render", "clutter", "texture", "image_dir"),
 )
 #: Values of :data:`PATH_KEYS` that are names, not paths.
 PATH_NAMES = ("debian",)

@@ -100,6 +100,8 @@ LEGACY_VALUES: dict[tuple[str, str], Any] = {
     ("photos", "pairs_per_object"): 30,
     # test renders without the recipe's ground plane, as before the key existed
     ("eval", "ground"): False,
+    # likewise without its clutter
+    ("eval", "clutter"): False,
 }
 
 
@@ -187,6 +189,8 @@ EVAL_DEFAULTS: dict[str, Any] = {
     # The ground plane (render.ground) under the rendered test objects too; off for the same
     # reason: a recipe with a ground is scored on the pairs one without it is scored on.
     "ground": False,
+    # Clutter (render.clutter) in the rendered test pairs too; off for the same reason.
+    "clutter": False,
     "mnn_ratio": None,  # Lowe ratio for the +mnn baselines (e.g. 0.8), None = off
     "which": "best",  # checkpoint weights: best | last
     # Match-score threshold at test time for every learned matcher (None = each model's own
@@ -220,6 +224,7 @@ EVAL_CHECKS = {
     "seed_offset": Check("int", low=0),
     "camera_effects": Check("bool"),
     "ground": Check("bool"),
+    "clutter": Check("bool"),
     "mnn_ratio": Check("float", above=0, high=1, optional=True),
     "which": Check("str", choices=("best", "last")),
     "val_threshold": Check("str", choices=("grid", "model")),
