@@ -3,18 +3,17 @@
 from __future__ import annotations
 
 import json
-import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
+from render_variants import assert_same_pixels, render_variants
 
 from synth.cameras import Camera, intrinsics_from_fov, look_at_origin
 from synth.clutter import ClutterSampler, textured_piece
 from synth.config import ConfigError
-from synth.dataset import PairDataset, read_image
+from synth.dataset import PairDataset
 from synth.gt import correspondence_field
-from synth.pipeline import normalise_render_conf, render_identity, run_render
+from synth.pipeline import normalise_render_conf, render_identity
 from synth.procedural import textured_box
 from synth.render import Clutter, GroundPlane, Renderer
 
@@ -31,17 +30,12 @@ def renders(demo_meshes, tmp_path_factory):
     """One procedural object rendered without clutter, with clutter that is never drawn (other
     settings changed) and with clutter on every pair; same seed."""
     root = tmp_path_factory.mktemp("clutter")
-    meshes = root / "meshes"
-    folder = sorted(p.parent for p in Path(demo_meshes).rglob("model.obj"))[0]
-    shutil.copytree(folder, meshes / folder.relative_to(demo_meshes))
     confs = {
-        "plain": normalise_render_conf(BASE),
-        "off": normalise_render_conf({**BASE, "clutter": {"prob": 0.0, "count": [4, 5]}}),
-        "clutter": normalise_render_conf({**BASE, "clutter": CLUTTER}),
+        "plain": BASE,
+        "off": {**BASE, "clutter": {"prob": 0.0, "count": [4, 5]}},
+        "clutter": {**BASE, "clutter": CLUTTER},
     }
-    for name, conf in confs.items():
-        run_render(meshes, root / name, conf, progress=False)
-    return root, confs
+    return root, render_variants(demo_meshes, root, confs)
 
 
 def test_clutter_that_is_never_drawn_changes_no_pixel_and_no_identity(renders):
@@ -50,13 +44,7 @@ def test_clutter_that_is_never_drawn_changes_no_pixel_and_no_identity(renders):
     assert "clutter" not in render_identity(confs["plain"])
     assert render_identity(confs["clutter"])["clutter"]["prob"] == 1.0
     assert "clutter" not in json.loads((root / "plain" / "dataset.json").read_text())["render"]
-    a, b = PairDataset(root / "plain"), PairDataset(root / "off")
-    for ra, rb in zip(a.records, b.records):
-        assert ra.extra == rb.extra == {}
-        for v in (0, 1):
-            ia = read_image(root / "plain" / ra.files[f"image{v}"])
-            ib = read_image(root / "off" / rb.files[f"image{v}"])
-            assert np.array_equal(ia, ib)
+    assert_same_pixels(root / "plain", root / "off")
 
 
 def test_clutter_pixels_get_ground_truth_that_aligns_the_views(renders):

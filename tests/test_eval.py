@@ -327,29 +327,17 @@ def test_test_renders_are_clean_unless_eval_camera_effects(tmp_path):
         build_eval_config("quick", base + ["eval.camera_effects=3"])
 
 
-def test_test_renders_have_no_ground_unless_eval_ground(tmp_path):
-    """A ground plane (render.ground) augments training renders like the camera effects."""
+@pytest.mark.parametrize("section", ["ground", "clutter"])
+def test_test_renders_leave_out_a_ground_or_clutter_unless_eval_keeps_them(tmp_path, section):
+    """A ground plane (render.ground) and clutter (render.clutter) augment training renders like
+    the camera effects: the test pairs leave them out unless eval.ground / eval.clutter."""
     from adapt.jobs.evaluate import build_eval_config, test_render_conf
     from synth.pipeline import render_identity
 
     base = [f"data.cache_dir={tmp_path}", "eval.match_threshold=0.02"]
     clean = build_eval_config("quick", base)
-    grounded = build_eval_config("quick", base + ["render.ground.prob=0.5"])
-    assert render_identity(grounded["render"])["ground"]["prob"] == 0.5
-    assert render_identity(test_render_conf(grounded)) == render_identity(test_render_conf(clean))
-    kept = build_eval_config("quick", base + ["render.ground.prob=0.5", "eval.ground=true"])
-    assert render_identity(test_render_conf(kept))["ground"]["prob"] == 0.5
-
-
-def test_test_renders_have_no_clutter_unless_eval_clutter(tmp_path):
-    """Clutter (render.clutter) augments training renders like the ground plane."""
-    from adapt.jobs.evaluate import build_eval_config, test_render_conf
-    from synth.pipeline import render_identity
-
-    base = [f"data.cache_dir={tmp_path}", "eval.match_threshold=0.02"]
-    clean = build_eval_config("quick", base)
-    cluttered = build_eval_config("quick", base + ["render.clutter.prob=0.5"])
-    assert render_identity(cluttered["render"])["clutter"]["prob"] == 0.5
-    assert render_identity(test_render_conf(cluttered)) == render_identity(test_render_conf(clean))
-    kept = build_eval_config("quick", base + ["render.clutter.prob=0.5", "eval.clutter=true"])
-    assert render_identity(test_render_conf(kept))["clutter"]["prob"] == 0.5
+    drawn = build_eval_config("quick", base + [f"render.{section}.prob=0.5"])
+    assert render_identity(drawn["render"])[section]["prob"] == 0.5
+    assert render_identity(test_render_conf(drawn)) == render_identity(test_render_conf(clean))
+    kept = build_eval_config("quick", base + [f"render.{section}.prob=0.5", f"eval.{section}=true"])
+    assert render_identity(test_render_conf(kept))[section]["prob"] == 0.5

@@ -3,18 +3,17 @@
 from __future__ import annotations
 
 import json
-import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
+from render_variants import assert_same_pixels, render_variants
 
 from synth.cameras import Camera, intrinsics_from_fov, look_at_origin
 from synth.config import ConfigError
-from synth.dataset import PairDataset, read_image
+from synth.dataset import PairDataset
 from synth.ground import GroundSampler, contact_shadow
 from synth.gt import correspondence_field
-from synth.pipeline import normalise_render_conf, render_identity, run_render
+from synth.pipeline import normalise_render_conf, render_identity
 from synth.procedural import textured_box
 from synth.render import GroundPlane, Renderer
 
@@ -29,17 +28,12 @@ def renders(demo_meshes, tmp_path_factory):
     """One procedural object rendered without a ground, with a ground that is never drawn
     (other settings changed) and with one on every pair; same seed."""
     root = tmp_path_factory.mktemp("ground")
-    meshes = root / "meshes"
-    folder = sorted(p.parent for p in Path(demo_meshes).rglob("model.obj"))[0]
-    shutil.copytree(folder, meshes / folder.relative_to(demo_meshes))
     confs = {
-        "plain": normalise_render_conf(BASE),
-        "off": normalise_render_conf({**BASE, "ground": {"prob": 0.0, "half_extent": [1, 2]}}),
-        "ground": normalise_render_conf({**BASE, "ground": GROUND}),
+        "plain": BASE,
+        "off": {**BASE, "ground": {"prob": 0.0, "half_extent": [1, 2]}},
+        "ground": {**BASE, "ground": GROUND},
     }
-    for name, conf in confs.items():
-        run_render(meshes, root / name, conf, progress=False)
-    return root, confs
+    return root, render_variants(demo_meshes, root, confs)
 
 
 def test_a_ground_that_is_never_drawn_changes_no_pixel_and_no_identity(renders):
@@ -49,13 +43,7 @@ def test_a_ground_that_is_never_drawn_changes_no_pixel_and_no_identity(renders):
     assert "ground" not in render_identity(confs["plain"])
     assert render_identity(confs["ground"])["ground"]["prob"] == 1.0
     assert "ground" not in json.loads((root / "plain" / "dataset.json").read_text())["render"]
-    a, b = PairDataset(root / "plain"), PairDataset(root / "off")
-    for ra, rb in zip(a.records, b.records):
-        assert ra.extra == rb.extra == {}
-        for v in (0, 1):
-            ia = read_image(root / "plain" / ra.files[f"image{v}"])
-            ib = read_image(root / "off" / rb.files[f"image{v}"])
-            assert np.array_equal(ia, ib)
+    assert_same_pixels(root / "plain", root / "off")
 
 
 def test_ground_pixels_are_in_the_depth_with_exact_ground_truth(renders):
