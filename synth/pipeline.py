@@ -273,6 +273,8 @@ class PairRenderer:
                 f"{attempts} attempts (best {best}); lower render.min_correspondences or "
                 "narrow render.camera.baseline"
             )
+            if self.clutter.enabled:  # pieces in front hide object pixels from the count
+                reason += " (or lower render.clutter.front or render.clutter.size)"
             return PairResult(pid, record.mesh_id, False, reason, timings=dict(timings))
 
         t = time.perf_counter()

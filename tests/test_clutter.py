@@ -13,7 +13,7 @@ from synth.clutter import ClutterSampler, textured_piece
 from synth.config import ConfigError
 from synth.dataset import PairDataset
 from synth.gt import correspondence_field
-from synth.pipeline import normalise_render_conf, render_identity
+from synth.pipeline import normalise_render_conf, render_identity, run_render
 from synth.procedural import textured_box
 from synth.render import Clutter, GroundPlane, Renderer
 
@@ -156,3 +156,21 @@ def test_clutter_off_draws_nothing_and_settings_are_checked():
         normalise_render_conf({"clutter": {"texture": {"kind": "marble"}}})
     with pytest.raises(ValueError, match="shape 'cone'"):
         textured_piece("cone", 0.3, np.zeros((4, 4, 3), np.uint8), rng)
+
+
+def test_a_pair_that_clutter_keeps_from_its_overlap_says_what_to_lower(demo_meshes, tmp_path):
+    """The overlap minimum counts visible object pixels: with clutter on, the failure names
+    the clutter settings beside the usual ones."""
+    conf = {**BASE, "min_correspondences": W * H, "max_attempts": 1, "pairs_per_mesh": 1}
+    root = tmp_path / "strict"
+    render_variants(demo_meshes, root, {"clutter": {**conf, "clutter": CLUTTER}})
+    summary = run_render(
+        root / "meshes",
+        root / "again",
+        normalise_render_conf({**conf, "clutter": CLUTTER}),
+        progress=False,
+    )
+    reasons = [reason for _, reason in summary.failed_pairs]
+    assert reasons and all("render.clutter.front" in r for r in reasons)
+    plain = run_render(root / "meshes", root / "plain", normalise_render_conf(conf), progress=False)
+    assert plain.failed_pairs and not any("clutter" in r for _, r in plain.failed_pairs)
